@@ -108,7 +108,8 @@ def _add_floor(spec: mujoco.MjSpec, terrain: Terrain, friction: float):
   elif terrain.kind == "hfield":
     n = terrain.resolution
     spec.add_hfield(name="terrain", nrow=n, ncol=n,
-                    size=[terrain.size[0], terrain.size[1], terrain.max_height, 0.05])
+                    size=[terrain.size[0], terrain.size[1], terrain.max_height, 0.05],
+                    userdata=hfield_elevation(terrain).ravel().tolist())
     # The floor's mean level sits at z = 0: the geom is lowered by half the elevation range
     # and the elevation data (set after compiling) is centred on 0.5.
     spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_HFIELD, hfieldname="terrain",
@@ -268,14 +269,9 @@ def compile_model(p: BipedParams, terrain: Terrain = Terrain()) -> mujoco.MjMode
   """Compiles the biped with its `home` keyframe (and heightfield data, if any)."""
   spec = build_spec(p, terrain)
   model = spec.compile()
-  if terrain.kind == "hfield":
-    model.hfield_data[:] = hfield_elevation(terrain).ravel()
   q = home_qpos(model, p)
   if terrain.kind == "hfield":
     # Rest the feet on the terrain: lift by the highest elevation near the origin.
     q[2] += _max_elevation_near_origin(model, terrain, radius=0.5)
   spec.add_key(name="home", qpos=q.tolist(), qvel=[0.0] * model.nv, ctrl=[0.0] * model.nu)
-  model = spec.compile()
-  if terrain.kind == "hfield":
-    model.hfield_data[:] = hfield_elevation(terrain).ravel()
-  return model
+  return spec.compile()
