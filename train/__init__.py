@@ -1,0 +1,10 @@
+"""Training: recurrent PPO with the oracle-supervised loss (paper eqs. 8-9).
+
+  train.networks   LSTM actor / MLP critic, observation normalizer, export + `load_exported`
+  train.losses     GAE, PPO and supervised loss terms
+  train.ppo        `PPOConfig`, method presets, `TrainingState`, `make_ppo`, `train`
+  train.wrappers   Playground-style `State`, episode / auto-reset / vmap wrappers
+  train.envs       env registry (`make(name, **kwargs)`) and small test envs
+  train.checkpoint orbax checkpoints
+  train.run        `python -m train.run --robot NAME --method {bor,or,resrl,il} ...`
+"""

@@ -1,0 +1,449 @@
+"""Recurrent PPO with the oracle-supervised loss (paper, "Supervised Loss", eqs. 8-9).
+
+One update:
+  1. Roll the LSTM actor through B envs for `unroll_length` = T steps (`lax.scan`), storing each
+     sequence's initial carry; the carry is zeroed exactly where an episode starts.
+  2. Update the observation normalizer.
+  3. `num_updates_per_batch` epochs (`lax.scan`), each shuffling the B sequences over envs (never
+     across time) into `num_minibatches` minibatches (`lax.scan`), each a gradient step on
+     L_total = w_rl L_rl + w_sup L_sup (eq. 9) with truncated BPTT over the T steps.
+
+Methods (`METHODS`): `bor` residual with w_sup = 10 (the paper's), `or` direct torque with
+w_sup = 10, `resrl` residual with w_sup = 0 (the env keeps its R_tau reward), `il` w_rl = 0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from typing import Any, Callable, Dict, Mapping, NamedTuple, Optional
+
+from flax import struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from train import losses
+from train import networks as networks_lib
+from train import wrappers
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+  """Every hyperparameter of a run; saved as JSON beside its checkpoints.
+
+  Attributes:
+    robot: env name for `train.envs.make`.
+    method: "bor", "or", "resrl" or "il" (see `METHODS`).
+    residual: actions are residual torques tau_r added to tau_b (False: full torque).
+    w_rl: weight of the PPO loss in eq. 9.
+    w_sup: weight of the supervised loss in eq. 9.
+    num_envs: parallel envs B.
+    num_timesteps: env steps to train for.
+    episode_length: time limit in env steps.
+    action_repeat: env steps per action.
+    full_reset: reset finished envs with a fresh `reset` (new randomization) instead of the
+      cached first state.
+    unroll_length: T, rollout / BPTT sequence length.
+    num_minibatches: minibatches per epoch; must divide num_envs.
+    num_updates_per_batch: epochs over each rollout.
+    learning_rate: Adam step size.
+    max_grad_norm: global gradient-norm clip.
+    entropy_cost: weight of the entropy bonus in L_rl.
+    value_cost: weight of the value MSE in L_rl.
+    discounting: gamma.
+    gae_lambda: GAE lambda.
+    clipping_epsilon: PPO ratio clip.
+    normalize_advantage: standardize advantages per minibatch.
+    normalize_observations: running mean/std normalization of both observations.
+    reward_scaling: multiplies rewards in the RL loss (not the logged return).
+    checkpoint_every: save a checkpoint every this many updates (and at the end).
+    seed: PRNG seed.
+    network: actor/critic sizes.
+    env_kwargs: extra env constructor arguments (e.g. {"beta": 1.0}).
+  """
+  robot: str = "point_mass_oracle"
+  method: str = "bor"
+  residual: bool = True
+  w_rl: float = 1.0
+  w_sup: float = 10.0
+  num_envs: int = 4096
+  num_timesteps: int = 200_000_000
+  episode_length: int = 1000
+  action_repeat: int = 1
+  full_reset: bool = False
+  unroll_length: int = 32
+  num_minibatches: int = 4
+  num_updates_per_batch: int = 4
+  learning_rate: float = 3e-4
+  max_grad_norm: float = 1.0
+  entropy_cost: float = 1e-3
+  value_cost: float = 0.5
+  discounting: float = 0.99
+  gae_lambda: float = 0.95
+  clipping_epsilon: float = 0.2
+  normalize_advantage: bool = True
+  normalize_observations: bool = True
+  reward_scaling: float = 1.0
+  checkpoint_every: int = 50
+  seed: int = 0
+  network: networks_lib.NetworkConfig = networks_lib.NetworkConfig()
+  env_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+  @property
+  def steps_per_update(self) -> int:
+    return self.num_envs * self.unroll_length * self.action_repeat
+
+
+METHODS: Dict[str, Dict[str, Any]] = {
+    "bor": dict(residual=True, w_rl=1.0, w_sup=10.0),
+    "or": dict(residual=False, w_rl=1.0, w_sup=10.0),
+    "resrl": dict(residual=True, w_rl=1.0, w_sup=0.0),
+    "il": dict(residual=True, w_rl=0.0, w_sup=10.0),
+}
+
+
+def config_to_dict(cfg: PPOConfig) -> Dict[str, Any]:
+  """JSON-ready dict of a config."""
+  d = dataclasses.asdict(cfg)
+  d["env_kwargs"] = dict(cfg.env_kwargs)
+  return json.loads(json.dumps(d))
+
+
+def config_from_dict(d: Mapping[str, Any]) -> PPOConfig:
+  """Inverse of `config_to_dict`; unknown keys raise."""
+  d = dict(d)
+  net = networks_lib.network_config_from_dict(d.pop("network", {}))
+  return with_overrides(PPOConfig(network=net), d)
+
+
+def _coerce(value: Any, like: Any, key: str) -> Any:
+  """Converts a CLI string (or JSON value) to the type of the field's current value."""
+  if isinstance(value, str) and not isinstance(like, str):
+    text = value.strip()
+    if isinstance(like, bool):
+      if text.lower() not in ("true", "false", "1", "0"):
+        raise ValueError(f"{key}: expected a bool, got {value!r}")
+      return text.lower() in ("true", "1")
+    if isinstance(like, tuple):
+      text = text.strip("()[] ")
+      return tuple(int(x) if x.strip().lstrip("-").isdigit() else float(x)
+                   for x in text.split(",") if x.strip())
+    value = json.loads(text)
+  if isinstance(like, bool):
+    return bool(value)
+  if isinstance(like, int):
+    if float(value) != int(float(value)):
+      raise ValueError(f"{key}: expected an int, got {value!r}")
+    return int(float(value))
+  if isinstance(like, float):
+    return float(value)
+  if isinstance(like, tuple):
+    return tuple(value)
+  if isinstance(like, Mapping):
+    return dict(value)
+  return value
+
+
+def with_overrides(cfg: PPOConfig, overrides: Mapping[str, Any]) -> PPOConfig:
+  """Returns cfg with `overrides` applied; keys may be dotted ("network.lstm_sizes",
+  "env_kwargs.beta"); string values are parsed to the field's type (as from `--set k=v`)."""
+  top: Dict[str, Any] = {}
+  net: Dict[str, Any] = {}
+  env_kwargs = dict(cfg.env_kwargs)
+  names = {f.name for f in dataclasses.fields(PPOConfig)}
+  net_names = {f.name for f in dataclasses.fields(networks_lib.NetworkConfig)}
+  for key, value in overrides.items():
+    head, _, rest = key.partition(".")
+    if head == "network" and rest:
+      if rest not in net_names:
+        raise KeyError(f"unknown network field {rest!r}; known: {sorted(net_names)}")
+      net[rest] = _coerce(value, getattr(cfg.network, rest), key)
+    elif head == "network" and isinstance(value, Mapping):
+      for k, v in value.items():
+        net[k] = _coerce(v, getattr(cfg.network, k), f"network.{k}")
+    elif head == "env_kwargs" and rest:
+      env_kwargs[rest] = json.loads(value) if _is_json(value) else value
+    elif key in names:
+      top[key] = _coerce(value, getattr(cfg, key), key)
+    else:
+      raise KeyError(f"unknown config field {key!r}; known: {sorted(names)}")
+  if "env_kwargs" in top:
+    env_kwargs = dict(top.pop("env_kwargs"))
+  return dataclasses.replace(cfg, network=dataclasses.replace(cfg.network, **net),
+                             env_kwargs=env_kwargs, **top)
+
+
+def _is_json(value: Any) -> bool:
+  if not isinstance(value, str):
+    return False
+  try:
+    json.loads(value)
+    return True
+  except ValueError:
+    return False
+
+
+def make_config(method: str = "bor", **overrides: Any) -> PPOConfig:
+  """The preset of `method` (see `METHODS`) with `overrides` (dotted keys allowed) on top."""
+  if method not in METHODS:
+    raise KeyError(f"unknown method {method!r}; expected one of {sorted(METHODS)}")
+  cfg = with_overrides(PPOConfig(), {"method": method, **METHODS[method]})
+  return with_overrides(cfg, overrides)
+
+
+# ---------------------------------------------------------------------------------------------
+# Training state.
+
+
+@struct.dataclass
+class TrainingState:
+  """Everything a checkpoint holds.
+
+  Attributes:
+    params: {"policy": actor params, "value": critic params}.
+    opt_state: optax state.
+    normalizer: {"state": RunningStatistics, "privileged_state": RunningStatistics}.
+    env_steps: () env steps so far.
+    update_steps: () updates so far.
+    rng: (2,) PRNG key (raw uint32, so it checkpoints as an array).
+  """
+  params: Dict[str, Any]
+  opt_state: Any
+  normalizer: Dict[str, networks_lib.RunningStatistics]
+  env_steps: jax.Array
+  update_steps: jax.Array
+  rng: jax.Array
+
+
+class RolloutState(NamedTuple):
+  """What carries over between rollouts but is not checkpointed.
+
+  Attributes:
+    env_state: batched env `State`, [B] leaves.
+    carry: actor carry, [B, ...] leaves (not yet reset for envs that just finished).
+    episode_start: [B] 1.0 where `env_state.obs` is the first observation of an episode.
+  """
+  env_state: wrappers.State
+  carry: Any
+  episode_start: jax.Array
+
+
+class PPO(NamedTuple):
+  """The pure functions of one training setup.
+
+  Attributes:
+    networks: the actor/critic.
+    env: the wrapped, batched training env.
+    optimizer: the optax transform.
+    init: `(key) -> TrainingState`.
+    reset: `(key) -> RolloutState`.
+    unroll: `(policy_params, normalizer, RolloutState, key) -> (Rollout, RolloutState, stats)`.
+    training_step: jitted `(TrainingState, RolloutState) -> (TrainingState, RolloutState, metrics)`.
+  """
+  networks: networks_lib.PPONetworks
+  env: Any
+  optimizer: optax.GradientTransformation
+  init: Callable
+  reset: Callable
+  unroll: Callable
+  training_step: Callable
+
+
+def sup_target(info: Mapping[str, jax.Array], residual: bool) -> jax.Array:
+  """The supervised target of eq. 8: tau* - tau_b (residual) or tau* (direct). (..., nu)."""
+  if residual:
+    return info["oracle_torque"] - info["base_torque"]
+  return info["oracle_torque"]
+
+
+def make_ppo(env, cfg: PPOConfig) -> PPO:
+  """Builds the networks, the batched env and the jitted update for `env` (a single env)."""
+  if cfg.num_envs % cfg.num_minibatches:
+    raise ValueError(f"num_minibatches={cfg.num_minibatches} must divide "
+                     f"num_envs={cfg.num_envs}")
+  nets = networks_lib.make_networks(cfg.network, env.observation_size, env.action_size,
+                                    env.action_scale)
+  train_env = wrappers.wrap_for_training(env, cfg.episode_length, cfg.action_repeat,
+                                         cfg.full_reset)
+  optimizer = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
+                          optax.adam(cfg.learning_rate))
+  obs_keys = ("state", "privileged_state")
+
+  def init(key: jax.Array) -> TrainingState:
+    key, k_params = jax.random.split(key)
+    params = networks_lib.init_params(nets, k_params)
+    normalizer = {k: networks_lib.init_statistics(nets.observation_size[k][-1])
+                  for k in obs_keys}
+    return TrainingState(params=params, opt_state=optimizer.init(params),
+                         normalizer=normalizer, env_steps=jnp.zeros((), jnp.int64
+                         if jax.config.jax_enable_x64 else jnp.int32),
+                         update_steps=jnp.zeros((), jnp.int32), rng=key)
+
+  def reset(key: jax.Array) -> RolloutState:
+    env_state = train_env.reset(jax.random.split(key, cfg.num_envs))
+    return RolloutState(env_state, networks_lib.init_carry(cfg.network, (cfg.num_envs,)),
+                        jnp.ones((cfg.num_envs,)))
+
+  def unroll(policy_params, normalizer, rollout_state: RolloutState, key: jax.Array):
+    """T env steps of the B envs; returns ([T, B] rollout, new state, episode stats)."""
+    def step(carry, key_t):
+      env_state, policy_carry, start = carry
+      policy_carry = networks_lib.reset_carry(policy_carry, start, cfg.network)
+      obs = networks_lib.normalize(normalizer["state"], env_state.obs["state"],
+                                   cfg.network.obs_clip)
+      policy_carry, mean, log_std = nets.actor.apply(policy_params, policy_carry, obs)
+      action = mean + jnp.exp(log_std) * jax.random.normal(key_t, mean.shape)
+      next_state = train_env.step(env_state, action)
+      truncation = next_state.info["truncation"]
+      transition = losses.Transition(
+          obs=env_state.obs, action=action, reward=next_state.reward,
+          termination=next_state.done * (1.0 - truncation), truncation=truncation,
+          episode_start=start,
+          behavior_log_prob=networks_lib.gaussian_log_prob(action, mean, log_std),
+          sup_target=sup_target(env_state.info, cfg.residual))
+      ep = next_state.info["episode_metrics"]
+      success = next_state.metrics["success"] if "success" in next_state.metrics else truncation
+      stats = {"done": next_state.done, "return": ep["return"] * next_state.done,
+               "length": ep["length"] * next_state.done, "success": success * next_state.done}
+      return (next_state, policy_carry, next_state.done), (transition, stats)
+
+    env_state, carry, start = rollout_state
+    # Stored carry = the one step 0 consumes, so replay starts exactly where the rollout did.
+    initial_carry = networks_lib.reset_carry(carry, start, cfg.network)
+    (env_state, carry, start), (transitions, stats) = jax.lax.scan(
+        step, (env_state, initial_carry, start), jax.random.split(key, cfg.unroll_length))
+    rollout = losses.Rollout(transitions, initial_carry, env_state.obs)
+    stats = jax.tree.map(jnp.sum, stats)
+    return rollout, RolloutState(env_state, carry, start), stats
+
+  grad_fn = jax.value_and_grad(losses.compute_loss, has_aux=True)
+
+  def sgd_step(carry, minibatch: losses.Rollout):
+    params, opt_state, normalizer = carry
+    (_, metrics), grads = grad_fn(params, normalizer, minibatch, nets, cfg)
+    updates, opt_state = optimizer.update(grads, opt_state, params)
+    params = optax.apply_updates(params, updates)
+    metrics["grad_norm"] = optax.global_norm(grads)
+    return (params, opt_state, normalizer), metrics
+
+  def epoch(carry, key, rollout: losses.Rollout):
+    perm = jax.random.permutation(key, cfg.num_envs)
+    m = cfg.num_minibatches
+
+    def split_envs(x, axis):
+      x = jnp.take(x, perm, axis=axis)
+      x = jnp.reshape(x, x.shape[:axis] + (m, -1) + x.shape[axis + 1:])
+      return jnp.moveaxis(x, axis, 0)
+
+    minibatches = losses.Rollout(
+        transitions=jax.tree.map(lambda x: split_envs(x, 1), rollout.transitions),
+        initial_carry=jax.tree.map(lambda x: split_envs(x, 0), rollout.initial_carry),
+        bootstrap_obs=jax.tree.map(lambda x: split_envs(x, 0), rollout.bootstrap_obs))
+    return jax.lax.scan(sgd_step, carry, minibatches)
+
+  @jax.jit
+  def training_step(ts: TrainingState, rs: RolloutState):
+    rng, k_unroll, k_sgd = jax.random.split(ts.rng, 3)
+    rollout, rs, stats = unroll(ts.params["policy"], ts.normalizer, rs, k_unroll)
+    normalizer = ts.normalizer
+    if cfg.normalize_observations:
+      normalizer = {k: networks_lib.update_statistics(normalizer[k], rollout.transitions.obs[k])
+                    for k in obs_keys}
+    (params, opt_state, _), metrics = jax.lax.scan(
+        lambda c, k: epoch(c, k, rollout), (ts.params, ts.opt_state, normalizer),
+        jax.random.split(k_sgd, cfg.num_updates_per_batch))
+    metrics = jax.tree.map(jnp.mean, metrics)
+    metrics.update({f"episode/{k}": v for k, v in stats.items()})
+    metrics["rollout/reward"] = jnp.mean(rollout.transitions.reward)
+    ts = TrainingState(params=params, opt_state=opt_state, normalizer=normalizer,
+                       env_steps=ts.env_steps + cfg.steps_per_update,
+                       update_steps=ts.update_steps + 1, rng=rng)
+    return ts, rs, metrics
+
+  return PPO(nets, train_env, optimizer, init, reset, unroll, training_step)
+
+
+class EpisodeTracker:
+  """Turns per-update sums of finished episodes into means, keeping the last value when no
+  episode finished in an update."""
+
+  def __init__(self):
+    self.values = {"return": float("nan"), "length": float("nan"), "success": float("nan")}
+
+  def __call__(self, metrics: Dict[str, float]) -> Dict[str, float]:
+    out = {k: v for k, v in metrics.items() if not k.startswith("episode/")}
+    n = metrics.get("episode/done", 0.0)
+    if n > 0:
+      for k in self.values:
+        self.values[k] = metrics[f"episode/{k}"] / n
+    out["episode/count"] = n
+    out.update({f"episode/{k}": v for k, v in self.values.items()})
+    return out
+
+
+class TrainResult(NamedTuple):
+  """Output of `train`: the final state, the PPO functions and every update's metrics."""
+  training_state: TrainingState
+  ppo: PPO
+  metrics: list
+
+
+def train(env, cfg: PPOConfig, *, initial_state: Optional[TrainingState] = None,
+          progress_fn: Optional[Callable[[int, Dict[str, float]], None]] = None,
+          checkpoint_fn: Optional[Callable[[TrainingState], None]] = None,
+          ppo: Optional[PPO] = None) -> TrainResult:
+  """Trains until `cfg.num_timesteps` env steps.
+
+  Args:
+    env: a single env following the `train.envs` contract.
+    cfg: the run's config.
+    initial_state: a restored `TrainingState` to continue from (envs are reset).
+    progress_fn: called after every update with (env_steps, metrics of that update).
+    checkpoint_fn: called with the state every `cfg.checkpoint_every` updates and at the end.
+    ppo: reuse a `make_ppo(env, cfg)` (saves a compile).
+
+  Returns:
+    `TrainResult`.
+  """
+  ppo = ppo or make_ppo(env, cfg)
+  ts = initial_state if initial_state is not None else ppo.init(jax.random.PRNGKey(cfg.seed))
+  reset_key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), int(ts.update_steps))
+  rs = ppo.reset(reset_key)
+  tracker = EpisodeTracker()
+  history = []
+  last_saved = int(ts.update_steps)
+  t_last, steps_last = time.time(), int(ts.env_steps)
+  while int(ts.env_steps) < cfg.num_timesteps:
+    ts, rs, metrics = ppo.training_step(ts, rs)
+    metrics = tracker({k: float(v) for k, v in jax.device_get(metrics).items()})
+    steps = int(ts.env_steps)
+    now = time.time()
+    metrics["steps_per_second"] = (steps - steps_last) / max(now - t_last, 1e-9)
+    metrics["env_steps"] = steps
+    metrics["update"] = int(ts.update_steps)
+    t_last, steps_last = now, steps
+    history.append(metrics)
+    if progress_fn is not None:
+      progress_fn(steps, metrics)
+    if checkpoint_fn is not None and int(ts.update_steps) % cfg.checkpoint_every == 0:
+      checkpoint_fn(ts)
+      last_saved = int(ts.update_steps)
+  if checkpoint_fn is not None and int(ts.update_steps) != last_saved:
+    checkpoint_fn(ts)
+  return TrainResult(ts, ppo, history)
+
+
+def make_policy(ppo: PPO, ts: TrainingState, deterministic: bool = True):
+  """`(carry, obs dict, key) -> (carry, action)` for B envs from a training state."""
+  nets = ppo.networks
+
+  def policy(carry, obs, key=None):
+    x = networks_lib.normalize(ts.normalizer["state"], obs["state"], nets.config.obs_clip)
+    carry, mean, log_std = nets.actor.apply(ts.params["policy"], carry, x)
+    if deterministic:
+      return carry, mean
+    return carry, mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+
+  return policy

@@ -1,0 +1,151 @@
+"""Command line training.
+
+  python -m train.run --robot NAME --method {bor,or,resrl,il} --num-envs N --num-timesteps T \
+      --seed S --out DIR [--resume] [--beta B] [--set key=value ...]
+
+Writes into DIR:
+  config.json         the resolved `PPOConfig`
+  metrics.jsonl       one JSON object per update
+  tb/                 TensorBoard scalars (tensorboardX)
+  checkpoints/<step>/ orbax checkpoints every `checkpoint_every` updates and at the end
+  export/             params.msgpack + config.json for `train.networks.load_exported`
+
+`--set` takes any config field, dotted for nested ones: `--set unroll_length=16
+--set network.lstm_sizes=64,64 --set env_kwargs.beta=0.5`. With `--resume` the saved config is the
+base and the flags given on this command line override it (typically a larger --num-timesteps).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from typing import Any, Dict, List, Optional
+
+import jax
+
+from train import checkpoint
+from train import envs
+from train import networks as networks_lib
+from train import ppo as ppo_lib
+
+
+def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
+  p = argparse.ArgumentParser(prog="python -m train.run", description=__doc__.split("\n")[0])
+  p.add_argument("--robot", required=True, help="env name for train.envs.make")
+  p.add_argument("--method", choices=sorted(ppo_lib.METHODS), default=None,
+                 help="preset (default bor)")
+  p.add_argument("--num-envs", type=int, default=None)
+  p.add_argument("--num-timesteps", type=int, default=None)
+  p.add_argument("--seed", type=int, default=None)
+  p.add_argument("--out", required=True, help="run directory")
+  p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+  p.add_argument("--beta", type=float, default=None, help="randomization strength (env kwarg)")
+  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                 help="override any config field (repeatable)")
+  return p.parse_args(argv)
+
+
+def resolve_config(args: argparse.Namespace) -> ppo_lib.PPOConfig:
+  """Preset (or the saved config on --resume) + named flags + --set overrides."""
+  overrides: Dict[str, Any] = {"robot": args.robot}
+  for flag, key in (("num_envs", "num_envs"), ("num_timesteps", "num_timesteps"),
+                    ("seed", "seed")):
+    if getattr(args, flag) is not None:
+      overrides[key] = getattr(args, flag)
+  if args.beta is not None:
+    overrides["env_kwargs.beta"] = args.beta
+  for item in args.set:
+    key, sep, value = item.partition("=")
+    if not sep:
+      raise SystemExit(f"--set expects KEY=VALUE, got {item!r}")
+    overrides[key.strip()] = value
+  saved = os.path.join(args.out, "config.json")
+  if args.resume and os.path.exists(saved):
+    with open(saved) as f:
+      cfg = ppo_lib.config_from_dict(json.load(f))
+    if args.method is not None and args.method != cfg.method:
+      raise SystemExit(f"--method {args.method} differs from the saved run's {cfg.method}")
+    return ppo_lib.with_overrides(cfg, overrides)
+  return ppo_lib.make_config(args.method or "bor", **overrides)
+
+
+def _format(m: Dict[str, float]) -> str:
+  return (f"update {m['update']:5d} | steps {m['env_steps']:>11,d} | "
+          f"{m['steps_per_second']:>9,.0f} steps/s | return {m['episode/return']:8.3f} | "
+          f"success {m['episode/success']:5.2f} | loss {m['loss/total']:8.4f} "
+          f"(policy {m['loss/policy']:7.4f} value {m['loss/value']:8.4f} "
+          f"entropy {m['loss/entropy']:7.3f} sup {m['loss/sup']:8.4f})")
+
+
+def _truncate_metrics(path: str, max_step: int) -> None:
+  """Drops metrics lines written after the checkpoint being resumed from."""
+  if not os.path.exists(path):
+    return
+  with open(path) as f:
+    lines = [l for l in f if l.strip() and json.loads(l)["env_steps"] <= max_step]
+  with open(path, "w") as f:
+    f.writelines(lines)
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+  args = parse_args(argv)
+  cfg = resolve_config(args)
+  os.makedirs(args.out, exist_ok=True)
+  config_dict = ppo_lib.config_to_dict(cfg)
+  with open(os.path.join(args.out, "config.json"), "w") as f:
+    json.dump(config_dict, f, indent=2)
+
+  env = envs.make(cfg.robot, residual=cfg.residual, **cfg.env_kwargs)
+  ppo = ppo_lib.make_ppo(env, cfg)
+  initial_state = None
+  metrics_path = os.path.join(args.out, "metrics.jsonl")
+  if args.resume and checkpoint.latest_step(args.out) is not None:
+    target = ppo.init(jax.random.PRNGKey(cfg.seed))
+    initial_state, _ = checkpoint.restore(args.out, target)
+    step = int(initial_state.env_steps)
+    _truncate_metrics(metrics_path, step)
+    print(f"resumed from {args.out}/checkpoints/{step} "
+          f"(update {int(initial_state.update_steps)})", flush=True)
+  elif os.path.exists(metrics_path):
+    os.remove(metrics_path)
+
+  from tensorboardX import SummaryWriter  # pylint: disable=g-import-not-at-top
+  writer = SummaryWriter(os.path.join(args.out, "tb"))
+  metrics_file = open(metrics_path, "a")
+
+  def progress(step: int, metrics: Dict[str, float]) -> None:
+    print(_format(metrics), flush=True)
+    # NaN (no episode finished yet) is written as null, keeping each line strict JSON.
+    finite = {k: (v if math.isfinite(v) else None) for k, v in metrics.items()}
+    metrics_file.write(json.dumps(finite) + "\n")
+    metrics_file.flush()
+    for k, v in finite.items():
+      if v is not None:
+        writer.add_scalar(k, v, step)
+
+  def save(ts) -> None:
+    checkpoint.save(args.out, ts, config_dict)
+
+  print(f"training {cfg.robot} with {cfg.method}: {cfg.num_envs} envs x {cfg.unroll_length} "
+        f"steps per update, to {cfg.num_timesteps:,} steps", flush=True)
+  try:
+    result = ppo_lib.train(env, cfg, initial_state=initial_state, progress_fn=progress,
+                           checkpoint_fn=save, ppo=ppo)
+  finally:
+    metrics_file.close()
+    writer.close()
+  ts = result.training_state
+  networks_lib.export_policy(
+      os.path.join(args.out, "export"), ppo.networks, ts.params["policy"],
+      ts.normalizer["state"], cfg.normalize_observations,
+      extra_config={"robot": cfg.robot, "method": cfg.method, "residual": cfg.residual,
+                    "env_steps": int(ts.env_steps)})
+  print(f"done: {int(ts.env_steps):,} steps; exported policy to {args.out}/export", flush=True)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
