@@ -1,0 +1,397 @@
+"""The walking planner: velocity command -> footsteps -> VRP waypoints -> DCM, CoM and feet.
+
+One `step` per control tick, for one robot; `jax.vmap` it over environments. The state is a
+fixed-shape pytree, so neither the command values nor the gait phase ever change what is traced.
+
+Gait. The planner is time-driven. A step cycle starts at a touchdown: a double support (DS)
+moves the VRP linearly from the previous stance foot to the new one, then a single support (SS)
+holds the VRP on the stance foot while the other foot swings to the next footstep. The cycle
+ends at the scheduled touchdown time, or earlier when the swing foot reports contact after
+`touchdown_min_progress` of its swing. At each touchdown the preview is replanned from the
+current command, so a new command takes effect from the next footstep on.
+
+Standing start. `init` puts the robot in double support with the DCM = CoM above the feet's
+centre, at rest (VRP = DCM). The first DS, of `start_double_support_duration`, shifts the VRP to
+the first stance foot. A zero command makes the robot step in place at the nominal stance width
+(the gait never stops), which keeps starting and stopping on the same smooth path.
+
+Continuity. Each plan's DCM is exact and continuous within itself (eq. 3 with the backward
+recursion), but a new plan generally starts from a different DCM than the old one reached. The
+mismatch (DCM and VRP) is carried by a cubic blend that starts at the old plan's DCM and VRP and
+fades to the new plan over `blend_duration`; the blend pair still satisfies eq. (2), so the
+references stay consistent: dcm_dot = (dcm - vrp) / b at every tick, and dcm, vrp are continuous
+at replans.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from mjx_dcm import dcm as dcm_lib
+from mjx_dcm.footsteps import LEFT, RIGHT, clip_command, plan_footsteps
+from mjx_dcm.swing import swing_trajectory, wrap_angle
+
+
+class PlannerState(NamedTuple):
+  """Planner state of one robot (N = `n_preview_steps`, n = 2 N + 3 waypoints).
+
+  Attributes:
+    time: () time of the last `step` (s).
+    cycle_start: () start of the current step cycle, the last touchdown (s).
+    ds_duration: () duration of the current cycle's double support (s).
+    stance_side: () int32, the foot that carries the single support of this cycle (0 left).
+    footstep_pos: (N + 2, 3) the swing foot's lift-off, the stance foot, then N footsteps ahead;
+      row 2 is the current swing target (m).
+    footstep_yaw: (N + 2,) their yaws (rad).
+    plan: `DcmPlan` of this cycle; times relative to `cycle_start`.
+    blend_start: () start of the replan blend (s).
+    blend_offset: (3,) DCM offset of the blend at its start (m).
+    blend_rate: (3,) rate of that offset at its start (m/s).
+    com: (3,) CoM reference at `time` (m).
+    dcm: (3,) DCM reference at `time` (m).
+    command: (3,) clipped command of the last replan.
+    n_steps: () int32, touchdowns so far.
+  """
+
+  time: jax.Array
+  cycle_start: jax.Array
+  ds_duration: jax.Array
+  stance_side: jax.Array
+  footstep_pos: jax.Array
+  footstep_yaw: jax.Array
+  plan: dcm_lib.DcmPlan
+  blend_start: jax.Array
+  blend_offset: jax.Array
+  blend_rate: jax.Array
+  com: jax.Array
+  dcm: jax.Array
+  command: jax.Array
+  n_steps: jax.Array
+
+
+class References(NamedTuple):
+  """What the planner hands to the whole-body controller at one tick (rows: 0 left, 1 right).
+
+  Attributes:
+    dcm: (3,) xi_ref (m).
+    dcm_dot: (3,) xi_dot_ref = (xi_ref - v_ref) / b (m/s).
+    vrp: (3,) v_ref (m).
+    com: (3,) CoM reference x_ref (m).
+    com_vel: (3,) x_dot_ref = -(x_ref - xi_ref) / b (m/s).
+    com_acc: (3,) x_ddot_ref = (xi_dot_ref - x_dot_ref) / b (m/s^2).
+    foot_pos: (2, 3) foot (sole site) positions (m).
+    foot_vel: (2, 3) foot velocities (m/s); zero for a stance foot.
+    foot_acc: (2, 3) foot accelerations (m/s^2).
+    foot_yaw: (2,) foot yaws (rad).
+    foot_yaw_rate: (2,) (rad/s).
+    foot_yaw_acc: (2,) (rad/s^2).
+    in_stance: (2,) 1.0 where the foot should carry load (both in double support), else 0.0.
+    stance_side: () int32, the single-support stance foot of the current step (0 left, 1 right).
+    double_support: () bool.
+    phase_progress: () progress in [0, 1] through the current phase (DS or SS).
+    swing_progress: () progress in [0, 1] of the swing foot (0 in double support).
+    time_to_touchdown: () time left until the scheduled touchdown (s).
+    touchdown: () bool, a touchdown (and replan) happened at this tick.
+    footsteps: (N + 2, 3) lift-off, stance and preview footsteps (m).
+    footstep_yaw: (N + 2,) their yaws (rad).
+    command: (3,) the command after clipping.
+    command_clipped: () bool, the given command was outside the configured limits.
+  """
+
+  dcm: jax.Array
+  dcm_dot: jax.Array
+  vrp: jax.Array
+  com: jax.Array
+  com_vel: jax.Array
+  com_acc: jax.Array
+  foot_pos: jax.Array
+  foot_vel: jax.Array
+  foot_acc: jax.Array
+  foot_yaw: jax.Array
+  foot_yaw_rate: jax.Array
+  foot_yaw_acc: jax.Array
+  in_stance: jax.Array
+  stance_side: jax.Array
+  double_support: jax.Array
+  phase_progress: jax.Array
+  swing_progress: jax.Array
+  time_to_touchdown: jax.Array
+  touchdown: jax.Array
+  footsteps: jax.Array
+  footstep_yaw: jax.Array
+  command: jax.Array
+  command_clipped: jax.Array
+
+
+def _lift(cfg, points: jax.Array) -> jax.Array:
+  """VRP waypoints: ground points lifted by Delta z."""
+  return points + jnp.array([0.0, 0.0, cfg.com_height], points.dtype)
+
+
+def _make_plan(cfg, ds_start: jax.Array, footstep_pos: jax.Array, ds_duration) -> dcm_lib.DcmPlan:
+  """VRP waypoints [DS start, F1, F1, F2, F2, ...] and durations [DS, SS, DS, SS, ...]."""
+  dtype = footstep_pos.dtype
+  ground = jnp.concatenate([ds_start[None], jnp.repeat(footstep_pos[1:], 2, axis=0)], axis=0)
+  pair = jnp.array([cfg.double_support_duration, cfg.single_support_duration], dtype)
+  durations = jnp.tile(pair, cfg.n_preview_steps + 1).at[0].set(ds_duration)
+  return dcm_lib.make_plan(_lift(cfg, ground), durations, jnp.asarray(cfg.b, dtype))
+
+
+def _blend(cfg, state: PlannerState, t):
+  """The replan blend's DCM offset and its rate at time t (a cubic Hermite fading to zero)."""
+  duration = cfg.blend_duration
+  u = jnp.clip((t - state.blend_start) / duration, 0.0, 1.0)
+  h00 = (2.0 * u - 3.0) * u * u + 1.0
+  h10 = ((u - 2.0) * u + 1.0) * u
+  dh00 = 6.0 * u * (u - 1.0)
+  dh10 = (3.0 * u - 4.0) * u + 1.0
+  offset = h00 * state.blend_offset + duration * h10 * state.blend_rate
+  rate = dh00 / duration * state.blend_offset + dh10 * state.blend_rate
+  return offset, rate
+
+
+def _dcm_reference(cfg, state: PlannerState, t):
+  """(xi, xi_dot, v) of the state's plan plus its blend at time t; eq. (2) holds for the sum."""
+  b = cfg.b
+  xi, xi_dot, vrp = dcm_lib.evaluate_plan(state.plan, b, t - state.cycle_start)
+  offset, rate = _blend(cfg, state, t)
+  # The blend is a DCM offset with its own VRP offset offset - b rate, so eq. (2) still holds.
+  return xi + offset, xi_dot + rate, vrp + offset - b * rate
+
+
+def _with_blend(cfg, state: PlannerState, xi_target, vrp_target, t) -> PlannerState:
+  """Sets a blend that makes the state's DCM and VRP equal the targets at time t."""
+  b = cfg.b
+  xi, _, vrp = dcm_lib.evaluate_plan(state.plan, b, t - state.cycle_start)
+  d_xi = xi_target - xi
+  d_vrp = vrp_target - vrp
+  return state._replace(blend_start=t, blend_offset=d_xi, blend_rate=(d_xi - d_vrp) / b)
+
+
+def init(cfg, foot_pos: jax.Array, foot_yaw: jax.Array, t=0.0, command=None,
+         com=None) -> PlannerState:
+  """A planner standing in double support at time t, about to start walking.
+
+  The DCM and CoM start at rest above the feet's centre (or at `com`), with VRP = DCM. The first
+  swing foot is the one on the side the command moves towards: left for vy > 0, right for vy < 0,
+  and for vy = 0 left unless wz < 0.
+
+  Args:
+    cfg: a `PlannerConfig` (static).
+    foot_pos: (2, 3) current sole positions, row 0 left, row 1 right (m, world frame).
+    foot_yaw: (2,) current foot yaws (rad).
+    t: start time (s).
+    command: (3,) first command (vx, vy, wz); default zero (steps in place).
+    com: optional (3,) current CoM (m); default the feet's centre lifted by Delta z.
+
+  Returns:
+    A `PlannerState`; its dtype follows `foot_pos` (float32 unless x64 is on).
+  """
+  foot_pos = jnp.asarray(foot_pos)
+  dtype = jnp.result_type(foot_pos.dtype, float)
+  foot_pos = foot_pos.astype(dtype)
+  foot_yaw = jnp.asarray(foot_yaw, dtype)
+  t = jnp.asarray(t, dtype)
+  command = jnp.zeros((3,), dtype) if command is None else jnp.asarray(command, dtype)
+  command, _ = clip_command(cfg, command)
+
+  first_swing = jnp.where(command[1] > 0, LEFT,
+                          jnp.where(command[1] < 0, RIGHT,
+                                    jnp.where(command[2] < 0, RIGHT, LEFT))).astype(jnp.int32)
+  stance = (1 - first_swing).astype(jnp.int32)
+  stance_pos, stance_yaw = foot_pos[stance], foot_yaw[stance]
+  # Unwrap the swing foot's yaw next to the stance foot's, so later yaw references never jump
+  # by 2 pi.
+  swing_yaw = stance_yaw + wrap_angle(foot_yaw[first_swing] - stance_yaw)
+  ahead_pos, ahead_yaw = plan_footsteps(cfg, stance_pos, stance_yaw, stance, command,
+                                        cfg.n_preview_steps)
+  footstep_pos = jnp.concatenate([foot_pos[first_swing][None], stance_pos[None], ahead_pos])
+  footstep_yaw = jnp.concatenate([swing_yaw[None], stance_yaw[None], ahead_yaw])
+
+  if com is None:
+    ground = jnp.mean(foot_pos, axis=0)
+    com0 = _lift(cfg, ground)
+  else:
+    com0 = jnp.asarray(com, dtype)
+    ground = com0 - jnp.array([0.0, 0.0, cfg.com_height], dtype)
+  ds_duration = jnp.asarray(cfg.start_double_support_duration, dtype)
+  plan = _make_plan(cfg, ground, footstep_pos, ds_duration)
+  zeros3 = jnp.zeros((3,), dtype)
+  state = PlannerState(
+      time=t, cycle_start=t, ds_duration=ds_duration, stance_side=stance,
+      footstep_pos=footstep_pos, footstep_yaw=footstep_yaw, plan=plan, blend_start=t,
+      blend_offset=zeros3, blend_rate=zeros3, com=com0, dcm=com0, command=command,
+      n_steps=jnp.zeros((), jnp.int32))
+  # Standing at rest: xi = x = v at the start.
+  return _with_blend(cfg, state, com0, com0, t)
+
+
+def _replan(cfg, state: PlannerState, command: jax.Array, t_touchdown) -> PlannerState:
+  """The state after the swing foot lands on its target at `t_touchdown`."""
+  pos, yaw = state.footstep_pos, state.footstep_yaw
+  stance = (1 - state.stance_side).astype(jnp.int32)
+  ahead_pos, ahead_yaw = plan_footsteps(cfg, pos[2], yaw[2], stance, command,
+                                        cfg.n_preview_steps)
+  footstep_pos = jnp.concatenate([pos[1:3], ahead_pos])
+  footstep_yaw = jnp.concatenate([yaw[1:3], ahead_yaw])
+  ds_duration = jnp.asarray(cfg.double_support_duration, pos.dtype)
+  xi_old, _, vrp_old = _dcm_reference(cfg, state, t_touchdown)
+  new = state._replace(
+      cycle_start=t_touchdown, ds_duration=ds_duration, stance_side=stance,
+      footstep_pos=footstep_pos, footstep_yaw=footstep_yaw,
+      plan=_make_plan(cfg, pos[1], footstep_pos, ds_duration), command=command,
+      n_steps=state.n_steps + 1)
+  return _with_blend(cfg, new, xi_old, vrp_old, t_touchdown)
+
+
+def _foot_references(cfg, state: PlannerState, t):
+  """Feet pose, rates and the contact schedule at time t."""
+  dtype = state.footstep_pos.dtype
+  t_ss = cfg.single_support_duration
+  tau = t - state.cycle_start
+  double_support = tau < state.ds_duration
+  tau_swing = jnp.clip(tau - state.ds_duration, 0.0, t_ss)
+  swing_progress = jnp.where(double_support, 0.0, tau_swing / t_ss)
+  phase_progress = jnp.where(double_support, jnp.clip(tau / state.ds_duration, 0.0, 1.0),
+                             swing_progress)
+  pos, yaw = state.footstep_pos, state.footstep_yaw
+  s_pos, s_vel, s_acc, s_yaw, s_yaw_rate, s_yaw_acc = swing_trajectory(
+      pos[0], pos[2], yaw[0], yaw[2], cfg.swing_height, t_ss, tau_swing)
+
+  is_stance = jnp.arange(2) == state.stance_side  # (2,), the single-support foot
+  zeros3 = jnp.zeros((3,), dtype)
+  pick3 = lambda a, b: jnp.where(is_stance[:, None], a[None], b[None])
+  pick = lambda a, b: jnp.where(is_stance, a, b)
+  in_stance = jnp.where(double_support, jnp.ones((2,), dtype), is_stance.astype(dtype))
+  return dict(
+      foot_pos=pick3(pos[1], s_pos), foot_vel=pick3(zeros3, s_vel), foot_acc=pick3(zeros3, s_acc),
+      foot_yaw=pick(yaw[1], s_yaw), foot_yaw_rate=pick(0.0, s_yaw_rate),
+      foot_yaw_acc=pick(0.0, s_yaw_acc), in_stance=in_stance, stance_side=state.stance_side,
+      double_support=double_support, phase_progress=phase_progress.astype(dtype),
+      swing_progress=swing_progress.astype(dtype),
+      time_to_touchdown=state.cycle_start + state.ds_duration + t_ss - t)
+
+
+def step(cfg, state: PlannerState, command: jax.Array, t, contact_events=None):
+  """Advances the planner to time t and returns the references there.
+
+  Args:
+    cfg: a `PlannerConfig` (static).
+    state: `PlannerState` from `init` or the last `step`.
+    command: (3,) (vx, vy, wz) in the heading frame (m/s, m/s, rad/s); clipped to the limits,
+      which `references.command_clipped` reports. It shapes the footsteps from the next replan.
+    t: scalar time (s), >= `state.time`; call at the control rate (at most one touchdown is
+      processed per call).
+    contact_events: optional (2,) bool, per foot (0 left), True when the foot touched down. A
+      swing foot's event after `touchdown_min_progress` of its swing ends the step early.
+
+  Returns:
+    (state, references): the new `PlannerState` and the `References` at t.
+  """
+  dtype = state.com.dtype
+  t = jnp.asarray(t, dtype)
+  command, clipped = clip_command(cfg, jnp.asarray(command, dtype))
+  if contact_events is None:
+    contact_events = jnp.zeros((2,), bool)
+  contact_events = jnp.asarray(contact_events).astype(bool)
+
+  ss_start = state.cycle_start + state.ds_duration
+  scheduled = ss_start + cfg.single_support_duration
+  swing_progress = (t - ss_start) / cfg.single_support_duration
+  swing_side = 1 - state.stance_side
+  early = (contact_events[swing_side] & (t >= ss_start)
+           & (swing_progress >= cfg.touchdown_min_progress))
+  touchdown = early | (t >= scheduled)
+  # Both branches are computed; `where` keeps the shapes fixed under vmap.
+  replanned = _replan(cfg, state, command, jnp.minimum(t, scheduled))
+  state = jax.tree.map(lambda a, b: jnp.where(touchdown, a, b), replanned, state)
+
+  b = cfg.b
+  xi, xi_dot, vrp = _dcm_reference(cfg, state, t)
+  h = jnp.maximum(t - state.time, 0.0)
+  com = dcm_lib.com_update(state.com, state.dcm, xi, h, b)
+  com_vel = (xi - com) / b
+  com_acc = (xi_dot - com_vel) / b
+  feet = _foot_references(cfg, state, t)
+  state = state._replace(time=t, com=com, dcm=xi)
+  refs = References(
+      dcm=xi, dcm_dot=xi_dot, vrp=vrp, com=com, com_vel=com_vel, com_acc=com_acc,
+      touchdown=touchdown, footsteps=state.footstep_pos, footstep_yaw=state.footstep_yaw,
+      command=command, command_clipped=clipped, **feet)
+  return state, refs
+
+
+def rollout(cfg, state: PlannerState, commands: jax.Array, times: jax.Array,
+            contact_events: jax.Array | None = None):
+  """`step` over a time series with `lax.scan`.
+
+  Args:
+    cfg: a `PlannerConfig` (static).
+    state: initial `PlannerState`.
+    commands: (T, 3) commands.
+    times: (T,) times (s), increasing.
+    contact_events: optional (T, 2) bool.
+
+  Returns:
+    (state, references) with every `References` field stacked along a leading (T,) axis.
+  """
+  dtype = state.com.dtype
+  times = jnp.asarray(times, dtype)
+  commands = jnp.asarray(commands, dtype)
+  if contact_events is None:
+    contact_events = jnp.zeros(times.shape + (2,), bool)
+
+  def body(s, x):
+    c, t, e = x
+    return step(cfg, s, c, t, e)
+
+  return jax.lax.scan(body, state, (commands, times, contact_events))
+
+
+class Planner(NamedTuple):
+  """The planner's pure functions with the config bound (optax style).
+
+  Attributes:
+    init: (foot_pos (2, 3), foot_yaw (2,), t=0., command=None, com=None) -> PlannerState.
+    step: (state, command (3,), t, contact_events (2,) | None) -> (PlannerState, References).
+    rollout: (state, commands (T, 3), times (T,), contact_events (T, 2) | None)
+      -> (PlannerState, References stacked over T).
+  """
+
+  init: callable
+  step: callable
+  rollout: callable
+
+
+def make_planner(cfg) -> Planner:
+  """Binds a `PlannerConfig` into `init`, `step` and `rollout` (not jitted; jit or vmap them)."""
+
+  def _init(foot_pos, foot_yaw, t=0.0, command=None, com=None):
+    return init(cfg, foot_pos, foot_yaw, t, command, com)
+
+  def _step(state, command, t, contact_events=None):
+    return step(cfg, state, command, t, contact_events)
+
+  def _rollout(state, commands, times, contact_events=None):
+    return rollout(cfg, state, commands, times, contact_events)
+
+  return Planner(_init, _step, _rollout)
+
+
+def standing_feet(robot):
+  """(foot_pos (2, 3), foot_yaw (2,)) of a `robots.Robot` at its home pose, as numpy arrays."""
+  import mujoco
+  import numpy as np
+
+  model = robot.mj_model
+  data = mujoco.MjData(model)
+  data.qpos[:] = robot.home_qpos
+  mujoco.mj_forward(model, data)
+  ids = [robot.foot_site_ids[s] for s in ("left", "right")]
+  pos = np.array([data.site_xpos[i] for i in ids])
+  mats = [data.site_xmat[i].reshape(3, 3) for i in ids]
+  yaw = np.array([np.arctan2(m[1, 0], m[0, 0]) for m in mats])
+  return pos, yaw
