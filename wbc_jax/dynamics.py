@@ -174,14 +174,6 @@ def _chain_mask(model, body_ids: np.ndarray) -> np.ndarray:
   return mask
 
 
-def _quat_dofs(model) -> np.ndarray:
-  """(nv,) bool: dofs whose motion axis is fixed in the child body (ball, free rotation)."""
-  jnt_type = np.asarray(model.jnt_type)[np.asarray(model.dof_jntid)]
-  dof_in_jnt = np.arange(model.nv) - np.asarray(model.jnt_dofadr)[np.asarray(model.dof_jntid)]
-  return (jnt_type == mujoco.mjtJoint.mjJNT_BALL) | (
-      (jnt_type == mujoco.mjtJoint.mjJNT_FREE) & (dof_in_jnt >= 3))
-
-
 # MJX backend ---------------------------------------------------------------------------------
 
 
@@ -214,13 +206,6 @@ def forward_mjx(model: mjx.Model, data: mjx.Data) -> mjx.Data:
   return mjx.rne(model, data)
 
 
-def _motion_cross(u: jax.Array, v: jax.Array) -> jax.Array:
-  """Spatial motion cross product u x v, both [angular; linear], (..., 6)."""
-  w, vu = u[..., :3], u[..., 3:]
-  return jnp.concatenate(
-      [jnp.cross(w, v[..., :3]), jnp.cross(w, v[..., 3:]) + jnp.cross(vu, v[..., :3])], axis=-1)
-
-
 def _point_jacobians(model: mjx.Model, data: mjx.Data, points: jax.Array,
                      body_ids: np.ndarray) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
   """Jacobians and J̇q̇ of P world points, each fixed to a body.
@@ -250,11 +235,10 @@ def _point_jacobians(model: mjx.Model, data: mjx.Data, points: jax.Array,
   jacp = jnp.swapaxes(jacp * mask[..., None], 1, 2)
   jacr = jnp.swapaxes(cdof_ang[None] * mask[..., None], 1, 2)
 
-  # Axes of ball and free-rotation dofs are fixed in the child body: they move with its full
-  # velocity, not the parent's that `mjx.com_vel` used (same correction as `mj_jacDot`).
-  cdof_dot = jnp.where(
-      _quat_dofs(model)[:, None],
-      _motion_cross(data.cvel[np.asarray(model.dof_bodyid)], data.cdof), data.cdof_dot)
+  # `mjx.com_vel` moves the axes of ball and free-rotation dofs with the parent's velocity,
+  # while they are fixed in the child (`mj_jacDot` corrects this in J̇). Contracted with qvel the
+  # correction is sum_j qvel_j (v_joint x cdof_j) = v_joint x v_joint = 0, so J̇q̇ needs none.
+  cdof_dot = data.cdof_dot
   w = mask * data.qvel[None]  # (P, nv): the point's chain, weighted by qvel.
   pvel = w @ cdof_lin + jnp.cross(w @ cdof_ang, offset)  # (P, 3) point velocity
   jdr = w @ cdof_dot[:, :3]
@@ -334,19 +318,17 @@ def forward_mujoco(model: mujoco.MjModel, data: mujoco.MjData) -> None:
   mujoco.mj_fwdVelocity(model, data)
 
 
-def _mujoco_point(model, data, point, body):
-  """Returns (jacp (3, nv), jacr (3, nv), J̇q̇ lin (3,), J̇q̇ ang (3,)) from C MuJoCo."""
-  jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
-  mujoco.mj_jac(model, data, jacp, jacr, point, body)
+def _mujoco_jdot_qdot(model, data, point, body) -> tuple[np.ndarray, np.ndarray]:
+  """J̇q̇ of a world point fixed to `body`, from `mj_jacDot`: (linear (3,), angular (3,))."""
   jdp, jdr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
   mujoco.mj_jacDot(model, data, jdp, jdr, point, body)
-  return jacp, jacr, jdp @ data.qvel, jdr @ data.qvel
+  return jdp @ data.qvel, jdr @ data.qvel
 
 
 def from_mujoco(model: mujoco.MjModel, data: mujoco.MjData, spec: DynamicsSpec) -> Dynamics:
   """Fills `Dynamics` on the host from plain MuJoCo, in float64 numpy.
 
-  Uses MuJoCo's own routines (`mj_fullM`, `mj_jacSite`, `mj_jac`, `mj_jacBodyCom`,
+  Uses MuJoCo's own routines (`mj_fullM`, `mj_jacSite`, `mj_jacBody`, `mj_jacBodyCom`,
   `mj_jacDot`, `qfrc_bias`), independent of the MJX path, so the two can check each other. The
   result can be fed to the same jitted JAX controller as `from_mjx`'s.
 
@@ -366,8 +348,7 @@ def from_mujoco(model: mujoco.MjModel, data: mujoco.MjData, spec: DynamicsSpec) 
   def site(s):
     jacp, jacr = np.zeros((3, nv)), np.zeros((3, nv))
     mujoco.mj_jacSite(model, data, jacp, jacr, s)
-    _, _, jdp, jdr = _mujoco_point(model, data, data.site_xpos[s], model.site_bodyid[s])
-    return jacp, jacr, jdp, jdr
+    return (jacp, jacr) + _mujoco_jdot_qdot(model, data, data.site_xpos[s], model.site_bodyid[s])
 
   contacts = [[site(s) for s in row] for row in spec.contact_site_ids]
   feet = [site(s) for s in spec.foot_site_ids]
@@ -380,12 +361,12 @@ def from_mujoco(model: mujoco.MjModel, data: mujoco.MjData, spec: DynamicsSpec) 
     jacp = np.zeros((3, nv))
     mujoco.mj_jacBodyCom(model, data, jacp, None, b)
     J_com += m_b / mass * jacp
-    jd_com += m_b / mass * _mujoco_point(model, data, data.xipos[b], b)[2]
+    jd_com += m_b / mass * _mujoco_jdot_qdot(model, data, data.xipos[b], b)[0]
 
   torso = spec.torso_body_id
   J_torso = np.zeros((3, nv))
   mujoco.mj_jacBody(model, data, None, J_torso, torso)
-  jd_torso = _mujoco_point(model, data, data.xpos[torso], torso)[3]
+  jd_torso = _mujoco_jdot_qdot(model, data, data.xpos[torso], torso)[1]
 
   return Dynamics(
       qpos=data.qpos.copy(),
