@@ -1,0 +1,644 @@
+"""Tests of the DCM/VRP planner (`mjx_dcm`): closed form, swing polynomials, CoM, DCM control,
+footsteps from commands, batching and tracing."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mjx_dcm
+import robots
+
+DT = 0.005  # control period (s), 200 Hz
+
+
+# Fixtures and shared jitted functions --------------------------------------------------------
+@functools.lru_cache(maxsize=None)
+def _robot_cfg(name):
+  robot = robots.load(name)
+  return robot, mjx_dcm.PlannerConfig.from_robot(robot)
+
+
+@functools.lru_cache(maxsize=None)
+def _jit_rollout(cfg):
+  return jax.jit(functools.partial(mjx_dcm.rollout, cfg))
+
+
+@functools.lru_cache(maxsize=None)
+def _jit_init(cfg):
+  return jax.jit(functools.partial(mjx_dcm.init, cfg))
+
+
+CHUNK = 100  # ticks per jitted rollout call; one compile per config serves every test length
+
+
+def _run(name, commands, contact_events=None, init_command=None, dt=DT):
+  """Rollout from standing at the home pose. commands: (T, 3); ticks at dt, 2 dt, ..."""
+  robot, cfg = _robot_cfg(name)
+  feet, yaws = mjx_dcm.standing_feet(robot)
+  commands = np.asarray(commands, np.float32)
+  n = commands.shape[0]
+  init_command = commands[0] if init_command is None else np.asarray(init_command, np.float32)
+  state = _jit_init(cfg)(jnp.asarray(feet, jnp.float32), jnp.asarray(yaws, jnp.float32),
+                         jnp.float32(0.0), jnp.asarray(init_command))
+  if contact_events is None:
+    contact_events = np.zeros((n, 2), bool)
+  pad = -n % CHUNK
+  commands = np.concatenate([commands, np.repeat(commands[-1:], pad, 0)])
+  contact_events = np.concatenate([np.asarray(contact_events, bool), np.zeros((pad, 2), bool)])
+  times = (dt * np.arange(1, n + pad + 1)).astype(np.float32)
+  s, chunks = state, []
+  for i in range(0, n + pad, CHUNK):
+    sl = slice(i, i + CHUNK)
+    s, refs = _jit_rollout(cfg)(s, jnp.asarray(commands[sl]), jnp.asarray(times[sl]),
+                                jnp.asarray(contact_events[sl]))
+    chunks.append(refs)
+  refs = jax.tree.map(lambda *a: np.concatenate([np.asarray(x) for x in a])[:n], *chunks)
+  return cfg, state, times[:n], refs
+
+
+def _constant(command, seconds, dt=DT):
+  return np.tile(np.asarray(command, np.float32), (int(round(seconds / dt)), 1))
+
+
+def _piecewise(segments, dt=DT):
+  return np.concatenate([_constant(c, s, dt) for c, s in segments])
+
+
+@pytest.fixture
+def x64():
+  with jax.enable_x64(True):
+    yield
+
+
+def _random_plan(rng, n=7):
+  vrp = rng.uniform(-0.3, 0.3, (n, 3)) + np.array([0.0, 0.0, 0.8])
+  durations = rng.uniform(0.1, 0.6, n - 1)
+  return vrp, durations
+
+
+# Config --------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", ["kangaroo", "h1_2", "bruce"])
+def test_config_from_robot(name):
+  robot, cfg = _robot_cfg(name)
+  g = robot.gait
+  assert cfg.com_height == pytest.approx(robot.com_height)
+  assert cfg.single_support_duration == pytest.approx(g.single_support_duration)
+  assert cfg.double_support_duration == pytest.approx(g.double_support_duration)
+  assert cfg.step_duration == pytest.approx(g.step_duration)
+  assert cfg.b == pytest.approx(np.sqrt(robot.com_height / 9.81), rel=1e-6)
+  assert cfg.mass == pytest.approx(robot.total_mass)
+  assert cfg.n_preview_steps >= 4
+  assert mjx_dcm.PlannerConfig.from_dict(__import__("json").loads(cfg.to_json())) == cfg
+  hash(cfg)  # usable as a static jit argument
+
+
+@pytest.mark.parametrize("override, match", [
+    (dict(single_support_duration=0.0), "single_support_duration"),
+    (dict(double_support_duration=-0.1), "double_support_duration"),
+    (dict(start_double_support_duration=0.0), "start_double_support_duration"),
+    (dict(com_height=-0.8), "real b"),
+    (dict(com_height=0.0), "real b"),
+    (dict(gravity=-9.81), "gravity"),
+    (dict(k_xi=(1.0, 0.0, 1.0)), "k_xi"),
+    (dict(n_preview_steps=3), "n_preview_steps"),
+    (dict(min_vx=0.1), "min_vx"),
+    (dict(max_command=(0.4, -0.1, 0.5)), "max_command"),
+    (dict(single_support_duration=float("nan")), "finite"),
+    (dict(not_a_field=1.0), "unknown"),
+])
+def test_config_rejects_bad_input(override, match):
+  robot, _ = _robot_cfg("h1_2")
+  with pytest.raises(mjx_dcm.PlannerConfigError, match=match):
+    mjx_dcm.PlannerConfig.from_robot(robot, **override)
+
+
+# Closed-form DCM (eqs. 2-3), float64 -------------------------------------------------------
+def test_dcm_coefficients_end_values(x64):
+  T, b = 0.4, 0.29
+  tau = jnp.linspace(0.0, T, 11)
+  alpha, beta, gamma = mjx_dcm.dcm_coefficients(T, b, tau)
+  np.testing.assert_allclose(alpha + beta + gamma, 1.0, atol=1e-14)
+  np.testing.assert_allclose([alpha[-1], beta[-1], gamma[-1]], [0.0, 0.0, 1.0], atol=1e-14)
+  np.testing.assert_allclose(gamma[0], np.exp(-T / b), rtol=1e-14)
+
+
+def test_dcm_at_satisfies_ode(x64):
+  rng = np.random.default_rng(0)
+  vrp, durations = _random_plan(rng)
+  b = 0.29
+  f = jax.jit(lambda t: mjx_dcm.dcm_at(vrp, durations, b, t))
+  ends = np.cumsum(durations)
+  h = 1e-6
+  times = rng.uniform(0.0, ends[-1], 200)
+  bounds = np.concatenate([[0.0], ends])
+  # Keep the finite-difference stencil inside one phase.
+  times = times[np.min(np.abs(times[:, None] - bounds[None]), axis=1) > 10 * h]
+  assert times.size > 150
+  for t in times:
+    xi, xi_dot, v = f(t)
+    fd = (f(t + h)[0] - f(t - h)[0]) / (2 * h)
+    np.testing.assert_allclose(fd, (xi - v) / b, atol=1e-6)
+    np.testing.assert_allclose(xi_dot, (xi - v) / b, atol=1e-12)
+
+
+def test_dcm_at_terminal_condition_and_vrp_interpolation(x64):
+  rng = np.random.default_rng(1)
+  vrp, durations = _random_plan(rng)
+  b = 0.35
+  total = durations.sum()
+  for t in (total, total + 1.0):
+    xi, xi_dot, v = mjx_dcm.dcm_at(vrp, durations, b, t)
+    np.testing.assert_allclose(xi, vrp[-1], atol=1e-12)
+    np.testing.assert_allclose(xi_dot, 0.0, atol=1e-11)
+    np.testing.assert_allclose(v, vrp[-1], atol=1e-12)
+  starts = np.concatenate([[0.0], np.cumsum(durations)])
+  for k in range(len(durations)):
+    t = starts[k] + 0.3 * durations[k]
+    _, _, v = mjx_dcm.dcm_at(vrp, durations, b, t)
+    np.testing.assert_allclose(v, vrp[k] + 0.3 * (vrp[k + 1] - vrp[k]), atol=1e-12)
+
+
+def test_dcm_at_continuous_across_phases(x64):
+  rng = np.random.default_rng(2)
+  vrp, durations = _random_plan(rng, n=9)
+  b = 0.25
+  f = jax.jit(lambda t: mjx_dcm.dcm_at(vrp, durations, b, t))
+  boundary = mjx_dcm.dcm_boundary_values(jnp.asarray(vrp), jnp.asarray(durations), b)
+  eps = 1e-9
+  for k, s in enumerate(np.cumsum(durations)[:-1]):
+    before, after = f(s - eps), f(s + eps)
+    np.testing.assert_allclose(before[0], after[0], atol=1e-7)  # xi
+    np.testing.assert_allclose(before[1], after[1], atol=1e-6)  # xi_dot (C1)
+    np.testing.assert_allclose(f(s)[0], boundary[k + 1], atol=1e-12)
+    np.testing.assert_allclose(f(s)[2], vrp[k + 1], atol=1e-12)
+
+
+def test_dcm_at_matches_backward_integration(x64):
+  """Independent check: RK4 of eq. (2) backward in time from xi(T_end) = v_n."""
+  rng = np.random.default_rng(3)
+  vrp, durations = _random_plan(rng, n=6)
+  b = 0.3
+  starts = np.concatenate([[0.0], np.cumsum(durations)])
+
+  def v_of(t):
+    k = min(np.searchsorted(starts, t, side="right") - 1, len(durations) - 1)
+    s = (t - starts[k]) / durations[k]
+    return vrp[k] + s * (vrp[k + 1] - vrp[k])
+
+  def rhs(t, xi):
+    return (xi - v_of(t)) / b
+
+  # Integrate each phase separately so RK4 never straddles a VRP kink.
+  xi = vrp[-1].copy()
+  expected = {starts[-1]: xi.copy()}
+  for k in reversed(range(len(durations))):
+    n_sub = 400
+    h = -durations[k] / n_sub
+    t = starts[k + 1]
+    for i in range(n_sub):
+      t_mid = t + 0.5 * h
+      t_end = starts[k] if i == n_sub - 1 else t + h
+      k1 = rhs(t - 1e-15, xi)
+      k2 = rhs(t_mid, xi + 0.5 * h * k1)
+      k3 = rhs(t_mid, xi + 0.5 * h * k2)
+      k4 = rhs(t_end + 1e-15, xi + h * k3)
+      xi = xi + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+      t = t_end
+      if i == n_sub // 2:
+        expected[t] = xi.copy()
+    expected[starts[k]] = xi.copy()
+  for t, want in expected.items():
+    np.testing.assert_allclose(mjx_dcm.dcm_at(vrp, durations, b, t)[0], want, atol=1e-9)
+
+
+def test_dcm_at_vmaps_over_time():
+  rng = np.random.default_rng(4)
+  vrp, durations = _random_plan(rng)
+  times = jnp.linspace(0.0, durations.sum(), 33)
+  f = jax.jit(lambda t: mjx_dcm.dcm_at(vrp, durations, 0.3, t))
+  xi, _, _ = jax.jit(jax.vmap(f))(times)
+  assert xi.shape == (33, 3) and xi.dtype == jnp.float32
+  for i in (0, 7, 32):
+    np.testing.assert_allclose(xi[i], f(times[i])[0], atol=1e-6)
+
+
+# CoM reference -------------------------------------------------------------------------------
+def test_com_update_is_exact_for_linear_dcm(x64):
+  b, h = 0.3, 0.05
+  x0 = np.array([0.1, -0.2, 0.8])
+  xi0, xi1 = np.array([0.2, 0.1, 0.82]), np.array([0.35, 0.0, 0.79])
+  # Reference: RK4 with 1000 sub-steps of x_dot = (xi(t) - x) / b.
+  x, n = x0.copy(), 1000
+  dh = h / n
+  xi = lambda s: xi0 + (xi1 - xi0) * s / h
+  for i in range(n):
+    s = i * dh
+    f = lambda s, x: (xi(s) - x) / b
+    k1 = f(s, x)
+    k2 = f(s + dh / 2, x + dh / 2 * k1)
+    k3 = f(s + dh / 2, x + dh / 2 * k2)
+    k4 = f(s + dh, x + dh * k3)
+    x = x + dh / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+  np.testing.assert_allclose(mjx_dcm.com_update(x0, xi0, xi1, h, b), x, atol=1e-12)
+  np.testing.assert_allclose(mjx_dcm.com_update(x0, xi0, xi1, 0.0, b), x0, atol=1e-15)
+
+
+def test_com_converges_to_dcm(x64):
+  """x_dot = -(x - xi) / b along a plan that ends at rest: the CoM ends on the final DCM."""
+  rng = np.random.default_rng(5)
+  vrp, durations = _random_plan(rng)
+  b = 0.3
+  f = jax.jit(lambda t: mjx_dcm.dcm_at(vrp, durations, b, t)[0])
+  total = durations.sum()
+  times = np.arange(0.0, total + 12 * b, 0.005)
+  x = np.array(f(0.0)) + np.array([0.05, -0.04, 0.02])  # start off the DCM
+  xi_prev = f(0.0)
+  gaps = []
+  for t0, t1 in zip(times[:-1], times[1:]):
+    xi = f(t1)
+    x = mjx_dcm.com_update(x, xi_prev, xi, t1 - t0, b)
+    xi_prev = xi
+    gaps.append(float(jnp.linalg.norm(x - xi)))
+  assert gaps[-1] < 1e-5
+  np.testing.assert_allclose(x, vrp[-1], atol=1e-5)
+  # Once the DCM is at rest the gap shrinks like exp(-t / b).
+  i0 = int(np.searchsorted(times, total + 1.0))
+  i1 = i0 + int(round(3 * b / 0.005))
+  assert gaps[i1] / gaps[i0] == pytest.approx(np.exp(-3.0), rel=1e-3)
+
+
+# Swing polynomial ----------------------------------------------------------------------------
+def test_swing_polynomial_boundary_conditions_and_apex(x64):
+  p0, p1 = jnp.array([0.1, 0.15, 0.0]), jnp.array([0.4, 0.2, 0.03])
+  yaw0, yaw1 = 0.2, -0.1
+  T, apex = 0.48, 0.08
+  f = jax.jit(lambda tau: mjx_dcm.swing_trajectory(p0, p1, yaw0, yaw1, apex, T, tau))
+  pos, vel, acc, yaw, yaw_rate, yaw_acc = f(0.0)
+  np.testing.assert_allclose(pos, p0, atol=1e-14)
+  np.testing.assert_allclose(np.concatenate([vel, acc, [yaw_rate, yaw_acc]]), 0.0, atol=1e-12)
+  assert float(yaw) == pytest.approx(yaw0, abs=1e-14)
+  pos, vel, acc, yaw, yaw_rate, yaw_acc = f(T)
+  np.testing.assert_allclose(pos, p1, atol=1e-14)
+  np.testing.assert_allclose(np.concatenate([vel, acc, [yaw_rate, yaw_acc]]), 0.0, atol=1e-11)
+  assert float(yaw) == pytest.approx(yaw1, abs=1e-14)
+  pos, vel, *_ = f(T / 2)
+  np.testing.assert_allclose(pos, [0.25, 0.175, 0.015 + apex], atol=1e-14)
+  assert abs(float(vel[2])) < 0.2  # near the top; exactly zero only for level ends
+  # Level ends: the apex is the highest point, at mid-swing.
+  q0, q1 = jnp.array([0.0, 0.0, 0.0]), jnp.array([0.3, 0.0, 0.0])
+  z = jax.vmap(lambda tau: mjx_dcm.swing_trajectory(q0, q1, 0.0, 0.0, apex, T, tau)[0][2])(
+      jnp.linspace(0.0, T, 101))
+  assert int(jnp.argmax(z)) == 50 and float(z.max()) == pytest.approx(apex, abs=1e-14)
+  assert float(z.min()) >= -1e-15
+
+
+def test_swing_polynomial_derivatives_match_finite_differences(x64):
+  p0, p1 = jnp.array([0.1, 0.15, 0.0]), jnp.array([0.4, 0.2, 0.03])
+  T, h = 0.48, 1e-6
+  f = jax.jit(lambda tau: mjx_dcm.swing_trajectory(p0, p1, 0.3, 0.6, 0.06, T, tau))
+  for tau in np.linspace(0.01, T - 0.01, 13):
+    lo, mid, hi = f(tau - h), f(tau), f(tau + h)
+    np.testing.assert_allclose((hi[0] - lo[0]) / (2 * h), mid[1], atol=1e-7)
+    np.testing.assert_allclose((hi[1] - lo[1]) / (2 * h), mid[2], atol=1e-6)
+    np.testing.assert_allclose((hi[3] - lo[3]) / (2 * h), mid[4], atol=1e-7)
+    np.testing.assert_allclose((hi[4] - lo[4]) / (2 * h), mid[5], atol=1e-6)
+
+
+def test_swing_yaw_takes_the_short_way(x64):
+  *_, yaw, _, _ = mjx_dcm.swing_trajectory(jnp.zeros(3), jnp.ones(3), 3.1, -3.1, 0.05, 0.4, 0.2)
+  assert abs(float(mjx_dcm.wrap_angle(yaw - np.pi))) < 0.05
+
+
+# DCM tracking law (eqs. 4-5) -----------------------------------------------------------------
+def test_dcm_control_numbers():
+  _, cfg = _robot_cfg("h1_2")
+  ref = mjx_dcm.References(*([None] * len(mjx_dcm.References._fields)))._replace(
+      dcm=jnp.array([0.3, 0.05, 0.84]), vrp=jnp.array([0.25, 0.16, 0.84]))
+  com = jnp.array([0.27, 0.02, 0.83])
+  # Zero error: the reference VRP.
+  v, f = mjx_dcm.dcm_control(ref, ref.dcm, com, cfg)
+  np.testing.assert_allclose(v, ref.vrp, atol=1e-7)
+  np.testing.assert_allclose(f, cfg.mass / cfg.b**2 * (com - ref.vrp), rtol=1e-5)
+  e = jnp.array([0.01, -0.02, 0.005])
+  v, f = mjx_dcm.dcm_control(ref, ref.dcm + e, com, cfg)
+  k = np.array(cfg.k_xi)
+  np.testing.assert_allclose(v, ref.vrp + (1 + cfg.b * k) * e, atol=1e-6)
+  np.testing.assert_allclose(f, cfg.mass / cfg.b**2 * (com - v), rtol=1e-5)
+  # A randomized mass per environment, batched.
+  masses = jnp.array([60.0, 70.0])
+  batch = jax.tree.map(lambda a: jnp.stack([a, a]), ref)
+  _, fb = mjx_dcm.dcm_control(batch, jnp.stack([ref.dcm + e] * 2), jnp.stack([com] * 2), cfg,
+                              mass=masses)
+  np.testing.assert_allclose(fb[1] / fb[0], 70.0 / 60.0, rtol=1e-5)
+
+
+def test_dcm_control_closed_loop_error_decays_with_k_xi(x64):
+  """With the DCM dynamics (eq. 2) driven by the law (eq. 4), e_xi decays as exp(-K_xi t)."""
+  _, cfg = _robot_cfg("kangaroo")
+  cfg = cfg.replace(k_xi=(2.0, 4.0, 6.0))
+  rng = np.random.default_rng(6)
+  vrp, durations = _random_plan(rng)
+  b = cfg.b
+  ref_at = jax.jit(lambda t: mjx_dcm.dcm_at(vrp, durations, b, t))
+
+  def xi_dot(t, xi):
+    r_xi, _, r_v = ref_at(t)
+    ref = mjx_dcm.References(*([None] * len(mjx_dcm.References._fields)))._replace(
+        dcm=r_xi, vrp=r_v)
+    v, _ = mjx_dcm.dcm_control(ref, xi, r_xi, cfg)
+    return (xi - v) / b
+
+  e0 = np.array([0.02, -0.01, 0.01])
+  xi = np.array(ref_at(0.0)[0]) + e0
+  h, t = 0.0005, 0.0
+  for _ in range(800):  # Heun's method; the reference is C1, so second order holds.
+    k1 = xi_dot(t, xi)
+    k2 = xi_dot(t + h, xi + h * k1)
+    xi, t = xi + h / 2 * (k1 + k2), t + h
+  e = xi - np.array(ref_at(t)[0])
+  np.testing.assert_allclose(e, e0 * np.exp(-np.array(cfg.k_xi) * t), rtol=2e-3, atol=1e-7)
+
+
+# Footsteps -----------------------------------------------------------------------------------
+def test_zero_command_steps_in_place():
+  _, cfg = _robot_cfg("h1_2")
+  pos, yaw = mjx_dcm.plan_footsteps(cfg, jnp.array([0.5, -0.163, 0.0]), 0.0, mjx_dcm.RIGHT,
+                                    jnp.zeros(3), 4)
+  np.testing.assert_allclose(pos[:, 0], 0.5, atol=1e-7)
+  np.testing.assert_allclose(pos[:, 1], [0.163, -0.163, 0.163, -0.163], atol=1e-7)
+  np.testing.assert_allclose(yaw, 0.0, atol=1e-7)
+
+
+def test_command_clipping_is_reported():
+  _, cfg = _robot_cfg("h1_2")
+  vx, vy, wz = cfg.max_command
+  out, clipped = mjx_dcm.clip_command(cfg, jnp.array([1.0, -1.0, 0.1]))
+  np.testing.assert_allclose(out, [vx, -vy, 0.1], atol=1e-7)
+  assert bool(clipped)
+  out, clipped = mjx_dcm.clip_command(cfg, jnp.array([-1.0, 0.0, 9.0]))
+  np.testing.assert_allclose(out, [cfg.min_vx, 0.0, wz], atol=1e-7)
+  assert bool(clipped)
+  out, clipped = mjx_dcm.clip_command(cfg, jnp.array([0.1, 0.05, -0.2]))
+  np.testing.assert_allclose(out, [0.1, 0.05, -0.2], atol=1e-7)
+  assert not bool(clipped)
+  out, clipped = mjx_dcm.clip_command(cfg, jnp.array([np.nan, 0.05, 0.0]))
+  np.testing.assert_allclose(out, [0.0, 0.05, 0.0], atol=1e-7)
+  assert bool(clipped)
+  # In the planner's references.
+  cmds = _constant([2.0, 0.0, 0.0], 0.05)
+  *_, refs = _run("h1_2", cmds)
+  assert refs.command_clipped.all()
+  np.testing.assert_allclose(refs.command[-1], [vx, 0.0, 0.0], atol=1e-7)
+  *_, refs = _run("h1_2", _constant([0.2, 0.0, 0.0], 0.05))
+  assert not refs.command_clipped.any()
+
+
+def _stride_velocity(cfg, refs):
+  """Mean (vx, vy, wz) of the landed footsteps: each foot's stride over two steps, expressed in
+  the heading of the footstep between (averaging both feet cancels the turning offsets)."""
+  td = np.flatnonzero(refs.touchdown)
+  pos = refs.footsteps[td, 1, :2]
+  yaw = refs.footstep_yaw[td, 1]
+  t_step = cfg.step_duration
+  lin, ang = [], []
+  for j in range(len(td) - 2):
+    c, s = np.cos(yaw[j + 1]), np.sin(yaw[j + 1])
+    d = pos[j + 2] - pos[j]
+    lin.append(np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]]) / (2 * t_step))
+    ang.append((yaw[j + 2] - yaw[j]) / (2 * t_step))
+  n = len(lin) // 2 * 2  # as many left as right strides
+  return np.mean(lin[:n], axis=0), float(np.mean(ang[:n])), len(td)
+
+
+@pytest.mark.parametrize("command", [
+    (0.3, 0.0, 0.0),   # forward
+    (-0.15, 0.0, 0.0),  # backward
+    (0.0, 0.15, 0.0),  # lateral
+    (0.0, 0.0, 0.4),   # turning in place
+    (0.3, -0.1, 0.4),  # combined
+])
+def test_mean_footstep_velocity_matches_command(command):
+  cfg, _, _, refs = _run("h1_2", _constant(command, 12.0))
+  lin, ang, n_steps = _stride_velocity(cfg, refs)
+  assert n_steps >= 18
+  command = np.asarray(command)
+  scale = max(np.linalg.norm(command[:2]), 0.02)
+  assert np.linalg.norm(lin - command[:2]) <= 0.05 * scale, (lin, command)
+  assert abs(ang - command[2]) <= 0.05 * max(abs(command[2]), 0.05), (ang, command)
+
+
+# The planner over time -----------------------------------------------------------------------
+def test_start_from_standing_is_at_rest():
+  robot, cfg = _robot_cfg("h1_2")
+  feet, yaws = mjx_dcm.standing_feet(robot)
+  state = _jit_init(cfg)(jnp.asarray(feet, jnp.float32), jnp.asarray(yaws, jnp.float32), 0.0,
+                         jnp.array([0.3, 0.0, 0.0]))
+  centre = feet.mean(0) + [0.0, 0.0, cfg.com_height]
+  _, refs = jax.jit(functools.partial(mjx_dcm.step, cfg))(state, jnp.array([0.3, 0.0, 0.0]),
+                                                          0.0, jnp.zeros(2, bool))
+  refs = jax.tree.map(np.asarray, refs)
+  np.testing.assert_allclose(refs.dcm, centre, atol=1e-6)
+  np.testing.assert_allclose(refs.com, centre, atol=1e-6)
+  np.testing.assert_allclose(refs.vrp, centre, atol=1e-6)
+  np.testing.assert_allclose(refs.dcm_dot, 0.0, atol=1e-5)
+  np.testing.assert_allclose(refs.com_vel, 0.0, atol=1e-5)
+  np.testing.assert_allclose(refs.in_stance, [1.0, 1.0])
+  np.testing.assert_allclose(refs.foot_pos, feet, atol=1e-7)
+  assert bool(refs.double_support) and float(refs.swing_progress) == 0.0
+
+
+def test_references_are_consistent_and_continuous():
+  """Start, walk, extreme command jumps, stop: xi and v never jump, eq. (2) holds at every tick,
+  and the CoM reference obeys x_dot = -(x - xi) / b."""
+  _, cfg = _robot_cfg("h1_2")
+  mx = np.array(cfg.max_command)
+  cmds = _piecewise([(mx * [1, 0, 0], 2.0), (mx * [-0.5, -1, -1], 2.0), (mx, 2.0),
+                     ((0, 0, 0), 3.0)])
+  cfg, state, t, r = _run("h1_2", cmds)
+  b = cfg.b
+  np.testing.assert_allclose(r.dcm_dot, (r.dcm - r.vrp) / b, atol=1e-4)
+  np.testing.assert_allclose(r.com_vel, (r.dcm - r.com) / b, atol=1e-4)
+  assert r.touchdown.sum() >= 14
+  # xi is C1: its increments match the trapezoid of xi_dot to float32 precision; a replan jump of
+  # even 1 mm would show as 0.2 m/s here.
+  fd = np.diff(r.dcm, axis=0) / DT - 0.5 * (r.dcm_dot[1:] + r.dcm_dot[:-1])
+  assert np.abs(fd).max() < 0.01
+  # xi_dot is continuous too (bounded second derivative) and so is the VRP: its steps are no
+  # larger than the VRP's travel in double support.
+  feet = r.footsteps[:, 1:3, :2]
+  v_speed = np.linalg.norm(feet[:, 1] - feet[:, 0], axis=1).max() / cfg.double_support_duration
+  assert np.linalg.norm(np.diff(r.vrp, axis=0), axis=1).max() < 1.2 * v_speed * DT
+  xi_ddot_max = (np.linalg.norm(r.dcm_dot, axis=1).max() + v_speed) / b
+  assert np.linalg.norm(np.diff(r.dcm_dot, axis=0), axis=1).max() < 1.2 * xi_ddot_max * DT
+  # The CoM follows x_dot = (xi - x) / b: trapezoid residual O(dt^2).
+  fd = np.diff(r.com, axis=0) / DT - 0.5 * (r.com_vel[1:] + r.com_vel[:-1])
+  assert np.abs(fd).max() < 1e-3
+  # The first tick continues from the standing state (VRP = DCM = CoM over the feet).
+  assert np.linalg.norm(r.vrp[0] - np.asarray(state.com)) < 1.2 * v_speed * DT
+  assert np.linalg.norm(r.dcm[0] - np.asarray(state.dcm)) < 1e-4
+
+
+def test_com_reference_converges_to_perturbed_trajectory():
+  """The CoM reference is a stable filter of the DCM: an offset decays exactly as exp(-t / b)."""
+  robot, cfg = _robot_cfg("kangaroo")
+  feet, yaws = mjx_dcm.standing_feet(robot)
+  cmd = jnp.array([0.2, 0.0, 0.1])
+  state = _jit_init(cfg)(jnp.asarray(feet, jnp.float32), jnp.asarray(yaws, jnp.float32), 0.0, cmd)
+  delta = jnp.array([0.05, -0.03, 0.02])
+  cmds = jnp.asarray(_constant(cmd, CHUNK * DT))
+  times = DT * jnp.arange(1, cmds.shape[0] + 1, dtype=jnp.float32)
+  roll = _jit_rollout(cfg)
+  events = jnp.zeros((cmds.shape[0], 2), bool)
+  _, r0 = roll(state, cmds, times, events)
+  _, r1 = roll(state._replace(com=state.com + delta), cmds, times, events)
+  np.testing.assert_allclose(r0.dcm, r1.dcm, atol=1e-7)  # the DCM plan does not depend on x
+  gap = np.asarray(r1.com - r0.com)
+  want = np.asarray(delta)[None] * np.exp(-np.asarray(times)[:, None] / cfg.b)
+  np.testing.assert_allclose(gap, want, atol=2e-6)
+
+
+def test_swing_foot_over_a_step():
+  robot, cfg = _robot_cfg("h1_2")
+  cfg_, state, t, r = _run("h1_2", _constant([0.3, 0.0, 0.0], 3.0))
+  td = np.flatnonzero(r.touchdown)
+  # First cycle: start DS, then SS; touchdowns one step duration apart afterwards.
+  first = cfg.start_double_support_duration + cfg.single_support_duration
+  assert t[td[0]] == pytest.approx(first, abs=DT)
+  np.testing.assert_allclose(np.diff(t[td]), cfg.step_duration, atol=DT * 1.01)
+  i0, i1 = td[0], td[1]  # one full cycle
+  stance = int(r.stance_side[i0])
+  swing = 1 - stance
+  ss = np.flatnonzero(~r.double_support[i0:i1]) + i0
+  ds = np.flatnonzero(r.double_support[i0:i1]) + i0
+  assert len(ds) == pytest.approx(cfg.double_support_duration / DT, abs=1)
+  np.testing.assert_array_equal(r.in_stance[ds], 1.0)
+  np.testing.assert_array_equal(r.in_stance[ss, stance], 1.0)
+  np.testing.assert_array_equal(r.in_stance[ss, swing], 0.0)
+  # Stance foot held still; swing foot leaves its old footstep, peaks, lands on the target.
+  np.testing.assert_allclose(r.foot_pos[i0:i1, stance], np.broadcast_to(
+      r.footsteps[i0, 1], (i1 - i0, 3)), atol=1e-7)
+  np.testing.assert_allclose(r.foot_vel[i0:i1, stance], 0.0)
+  z = r.foot_pos[ss, swing, 2]
+  ground = r.footsteps[i0, 0, 2]
+  assert z.max() == pytest.approx(ground + cfg.swing_height, abs=2e-4)
+  assert abs(r.swing_progress[ss][np.argmax(z)] - 0.5) < 0.02
+  np.testing.assert_allclose(r.foot_pos[i1 - 1, swing], r.footsteps[i0, 2], atol=2e-3)
+  np.testing.assert_allclose(r.foot_pos[i1, swing], r.footsteps[i0, 2], atol=1e-6)
+  fd = np.diff(r.foot_pos[ss, swing], axis=0) / DT - 0.5 * (r.foot_vel[ss[1:], swing]
+                                                             + r.foot_vel[ss[:-1], swing])
+  assert np.abs(fd).max() < 5e-3
+  fd = np.diff(r.foot_vel[ss, swing], axis=0) / DT - 0.5 * (r.foot_acc[ss[1:], swing]
+                                                             + r.foot_acc[ss[:-1], swing])
+  assert np.abs(fd).max() < 0.1
+  assert np.all(np.diff(r.phase_progress[ss]) > 0) and r.swing_progress[ds].max() == 0.0
+
+
+def test_early_touchdown_from_contact_event():
+  _, cfg = _robot_cfg("h1_2")
+  cmds = _constant([0.3, 0.0, 0.0], 2.0)
+  cfg, _, t, r_plain = _run("h1_2", cmds)
+  ss_start = cfg.start_double_support_duration
+  swing = 1 - int(r_plain.stance_side[0])
+  events = np.zeros((len(cmds), 2), bool)
+  early_time = ss_start + 0.3 * cfg.single_support_duration  # too early: ignored
+  touch_time = ss_start + 0.8 * cfg.single_support_duration
+  events[np.argmin(np.abs(t - early_time)), swing] = True
+  events[np.argmin(np.abs(t - early_time)) + 3, 1 - swing] = True  # stance foot: ignored
+  i_touch = int(np.argmin(np.abs(t - touch_time)))
+  events[i_touch, swing] = True
+  *_, r = _run("h1_2", cmds, contact_events=events)
+  assert np.flatnonzero(r.touchdown)[0] == i_touch
+  assert np.flatnonzero(r_plain.touchdown)[0] > i_touch
+  assert int(r.stance_side[i_touch]) == swing
+  fd = np.diff(r.dcm, axis=0) / DT - 0.5 * (r.dcm_dot[1:] + r.dcm_dot[:-1])
+  assert np.abs(fd).max() < 0.01  # still continuous
+
+
+def test_stopping_steps_in_place():
+  _, cfg = _robot_cfg("kangaroo")
+  cmds = _piecewise([((0.4, 0.0, 0.0), 3.0), ((0.0, 0.0, 0.0), 4.0)])
+  cfg, _, t, r = _run("kangaroo", cmds)
+  td = np.flatnonzero(r.touchdown)
+  after = td[t[td] > 3.0 + 2 * cfg.step_duration]
+  landed = r.footsteps[after, 1]
+  assert len(after) >= 3
+  np.testing.assert_allclose(landed[:, 0], landed[0, 0], atol=1e-5)  # no more progress
+  np.testing.assert_allclose(np.abs(landed[:, 1] - landed[:, 1].mean()),
+                             0.5 * cfg.stance_width, atol=1e-5)
+  # The DCM stays between the feet and stops advancing.
+  late = t > t[after[0]]
+  assert np.abs(r.dcm[late, 0] - landed[0, 0]).max() < 0.01
+  assert np.abs(r.dcm_dot[late, 0]).max() < 0.02
+
+
+def test_vmap_over_commands_equals_python_loop():
+  robot, cfg = _robot_cfg("bruce")
+  feet, yaws = mjx_dcm.standing_feet(robot)
+  feet, yaws = jnp.asarray(feet, jnp.float32), jnp.asarray(yaws, jnp.float32)
+  rng = np.random.default_rng(7)
+  lim = np.array(cfg.max_command)
+  commands = rng.uniform(-1.3, 1.3, (64, 3)).astype(np.float32) * lim  # some beyond the limits
+  n = int(round(1.0 / DT))
+  times = DT * jnp.arange(1, n + 1, dtype=jnp.float32)
+  events = jnp.zeros((n, 2), bool)
+
+  def run(command):
+    state = mjx_dcm.init(cfg, feet, yaws, 0.0, command)
+    cmds = jnp.broadcast_to(command, (n, 3))
+    return mjx_dcm.rollout(cfg, state, cmds, times, events)[1]
+
+  single = jax.jit(run)
+  batched = jax.jit(jax.vmap(run))(jnp.asarray(commands))
+  assert batched.dcm.shape == (64, n, 3) and batched.foot_pos.shape == (64, n, 2, 3)
+  assert int(batched.touchdown.sum()) >= 64 * 2
+  # float32 rounding differs between the batched and single programs; it is amplified by 1/b
+  # in rates and by 1/b^2 in accelerations.
+  atol = {"com_acc": 2e-4, "foot_acc": 2e-4, "foot_yaw_acc": 2e-4, "dcm_dot": 2e-5,
+          "com_vel": 2e-5, "foot_vel": 2e-5, "foot_yaw_rate": 2e-5}
+  for i in range(64):
+    one = single(jnp.asarray(commands[i]))
+    for name, a, b in zip(one._fields, one, batched):
+      np.testing.assert_allclose(np.asarray(b[i]), np.asarray(a), rtol=1e-5,
+                                 atol=atol.get(name, 2e-6), err_msg=f"{name}, command {i}")
+
+
+def test_changing_commands_does_not_retrace():
+  robot, cfg = _robot_cfg("h1_2")
+  feet, yaws = mjx_dcm.standing_feet(robot)
+  traces = []
+  planner = mjx_dcm.make_planner(cfg)
+
+  def counted(state, command, t, events):
+    traces.append(1)
+    return planner.step(state, command, t, events)
+
+  step = jax.jit(counted)
+  state = planner.init(jnp.asarray(feet, jnp.float32), jnp.asarray(yaws, jnp.float32))
+  touchdowns = 0
+  commands = [(0.0, 0.0, 0.0), (0.3, 0.1, -0.2), (5.0, -5.0, 5.0), (-0.2, 0.0, 0.5)]
+  for i in range(260):
+    command = jnp.asarray(commands[(i // 60) % 4], jnp.float32)
+    events = jnp.asarray([i % 7 == 0, i % 5 == 0])
+    state, refs = step(state, command, jnp.float32((i + 1) * DT), events)
+    touchdowns += int(refs.touchdown)
+  assert touchdowns >= 2
+  assert len(traces) == 1
+  assert step._cache_size() == 1
+
+
+def test_planner_runs_in_float64(x64):
+  robot, cfg = _robot_cfg("h1_2")
+  feet, yaws = mjx_dcm.standing_feet(robot)
+  state = jax.jit(functools.partial(mjx_dcm.init, cfg))(
+      jnp.asarray(feet), jnp.asarray(yaws), 0.0, jnp.array([0.2, 0., 0.]))
+  assert state.com.dtype == jnp.float64
+  cmds = jnp.tile(jnp.array([0.2, 0.0, 0.1]), (300, 1))
+  times = DT * jnp.arange(1, 301, dtype=jnp.float64)
+  _, r = jax.jit(functools.partial(mjx_dcm.rollout, cfg))(state, cmds, times)
+  assert r.dcm.dtype == jnp.float64 and bool(r.touchdown.any())
+  np.testing.assert_allclose(r.dcm_dot, (r.dcm - r.vrp) / cfg.b, atol=1e-12)
+  fd = np.diff(r.dcm, axis=0) / DT - 0.5 * (r.dcm_dot[1:] + r.dcm_dot[:-1])
+  assert np.abs(fd).max() < 2e-3  # O(dt^2 xi''') only; no jumps
