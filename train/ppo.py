@@ -258,6 +258,27 @@ def sup_target(info: Mapping[str, jax.Array], residual: bool) -> jax.Array:
   return info["oracle_torque"]
 
 
+def shuffle_minibatches(rollout: losses.Rollout, key: jax.Array,
+                        num_minibatches: int) -> losses.Rollout:
+  """Permutes the B envs and splits them into M minibatches of whole sequences.
+
+  Shuffles over envs, never across time: transitions [T, B, ...] -> [M, T, B / M, ...]; an env's
+  initial carry and bootstrap observation ([B, ...] -> [M, B / M, ...]) move with it.
+  """
+  num_envs = rollout.transitions.reward.shape[1]
+  perm = jax.random.permutation(key, num_envs)
+
+  def split_envs(x, axis):
+    x = jnp.take(x, perm, axis=axis)
+    x = jnp.reshape(x, x.shape[:axis] + (num_minibatches, -1) + x.shape[axis + 1:])
+    return jnp.moveaxis(x, axis, 0)
+
+  return losses.Rollout(
+      transitions=jax.tree.map(lambda x: split_envs(x, 1), rollout.transitions),
+      initial_carry=jax.tree.map(lambda x: split_envs(x, 0), rollout.initial_carry),
+      bootstrap_obs=jax.tree.map(lambda x: split_envs(x, 0), rollout.bootstrap_obs))
+
+
 def make_ppo(env, cfg: PPOConfig) -> PPO:
   """Builds the networks, the batched env and the jitted update for `env` (a single env)."""
   if cfg.num_envs % cfg.num_minibatches:
@@ -325,23 +346,11 @@ def make_ppo(env, cfg: PPOConfig) -> PPO:
     (_, metrics), grads = grad_fn(params, normalizer, minibatch, nets, cfg)
     updates, opt_state = optimizer.update(grads, opt_state, params)
     params = optax.apply_updates(params, updates)
-    metrics["grad_norm"] = optax.global_norm(grads)
+    metrics["grad_norm"] = optax.tree.norm(grads)
     return (params, opt_state, normalizer), metrics
 
   def epoch(carry, key, rollout: losses.Rollout):
-    perm = jax.random.permutation(key, cfg.num_envs)
-    m = cfg.num_minibatches
-
-    def split_envs(x, axis):
-      x = jnp.take(x, perm, axis=axis)
-      x = jnp.reshape(x, x.shape[:axis] + (m, -1) + x.shape[axis + 1:])
-      return jnp.moveaxis(x, axis, 0)
-
-    minibatches = losses.Rollout(
-        transitions=jax.tree.map(lambda x: split_envs(x, 1), rollout.transitions),
-        initial_carry=jax.tree.map(lambda x: split_envs(x, 0), rollout.initial_carry),
-        bootstrap_obs=jax.tree.map(lambda x: split_envs(x, 0), rollout.bootstrap_obs))
-    return jax.lax.scan(sgd_step, carry, minibatches)
+    return jax.lax.scan(sgd_step, carry, shuffle_minibatches(rollout, key, cfg.num_minibatches))
 
   @jax.jit
   def training_step(ts: TrainingState, rs: RolloutState):

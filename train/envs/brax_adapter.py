@@ -37,15 +37,15 @@ class BraxEnv:
   def action_scale(self) -> jax.Array:
     return jnp.ones((self.action_size,))
 
-  def _wrap(self, s) -> State:
+  def _wrap(self, s, info=None) -> State:
     zeros = jnp.zeros((self.action_size,))
+    info = dict(info or {}, base_torque=zeros, oracle_torque=zeros)
     return State(data=s, obs={"state": s.obs, "privileged_state": s.obs}, reward=s.reward,
-                 done=s.done, metrics=dict(s.metrics),
-                 info={"base_torque": zeros, "oracle_torque": zeros})
+                 done=s.done, metrics=dict(s.metrics), info=info)
 
   def reset(self, rng: jax.Array) -> State:
     return self._wrap(self.brax_env.reset(rng))
 
   def step(self, state: State, action: jax.Array) -> State:
     s = self.brax_env.step(state.data, jnp.clip(action, -1.0, 1.0))
-    return self._wrap(s)
+    return self._wrap(s, state.info)

@@ -1,0 +1,162 @@
+"""Recurrent bookkeeping: wrappers, carry resets at episode starts, stored initial carries."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from train import losses
+from train import networks as networks_lib
+from train import ppo as ppo_lib
+from train import wrappers
+
+
+class ClockEnv:
+  """Terminates after a random length L in {2, ..., 6} drawn at each reset.
+
+  obs["state"] = [t, L, noise]; base_torque = [L], oracle_torque = [L + 1] tag the episode.
+  """
+  action_size = 1
+  observation_size = {"state": (3,), "privileged_state": (3,)}
+  action_scale = jnp.ones((1,))
+
+  def _obs(self, t, length, key):
+    o = jnp.stack([t, length, jax.random.normal(key, ())])
+    return {"state": o, "privileged_state": o}
+
+  def reset(self, rng):
+    k_len, k_obs, rng = jax.random.split(rng, 3)
+    length = jax.random.randint(k_len, (), 2, 7).astype(jnp.float32)
+    t = jnp.zeros(())
+    return wrappers.State(
+        data={"t": t, "length": length}, obs=self._obs(t, length, k_obs), reward=jnp.zeros(()),
+        done=jnp.zeros(()), metrics={"clock": jnp.zeros(())},
+        info={"base_torque": length[None], "oracle_torque": length[None] + 1.0, "rng": rng})
+
+  def step(self, state, action):
+    rng, key = jax.random.split(state.info["rng"])
+    t = state.data["t"] + 1.0
+    length = state.data["length"]
+    return state.replace(data={"t": t, "length": length}, obs=self._obs(t, length, key),
+                         reward=1.0 + 0.0 * action[0], done=(t >= length).astype(jnp.float32),
+                         metrics={"clock": t}, info=dict(state.info, rng=rng))
+
+
+def test_wrappers_truncation_and_auto_reset():
+  env = wrappers.wrap_for_training(ClockEnv(), episode_length=4, full_reset=True)
+  B = 8
+  state = env.reset(jax.random.split(jax.random.PRNGKey(0), B))
+  step = jax.jit(env.step)
+  t_prev = np.asarray(state.obs["state"][:, 0])
+  len_prev = np.asarray(state.obs["state"][:, 1])
+  n_term = n_trunc = 0
+  for _ in range(30):
+    state = step(state, jnp.zeros((B, 1)))
+    done = np.asarray(state.done)
+    trunc = np.asarray(state.info["truncation"])
+    t_run = t_prev + 1
+    terminated = t_run >= len_prev
+    time_up = t_run >= 4
+    np.testing.assert_array_equal(done, (terminated | time_up).astype(np.float32))
+    np.testing.assert_array_equal(trunc, (time_up & ~terminated).astype(np.float32))
+    ep = state.info["episode_metrics"]
+    np.testing.assert_array_equal(np.asarray(ep["length"])[done > 0], t_run[done > 0])
+    np.testing.assert_array_equal(np.asarray(ep["return"])[done > 0], t_run[done > 0])
+    obs = np.asarray(state.obs["state"])
+    # A finished env already shows the new episode: t = 0, and its info matches its obs.
+    np.testing.assert_array_equal(obs[done > 0, 0], 0.0)
+    np.testing.assert_array_equal(np.asarray(state.info["base_torque"])[:, 0], obs[:, 1])
+    np.testing.assert_array_equal(np.asarray(state.info["oracle_torque"])[:, 0], obs[:, 1] + 1)
+    np.testing.assert_array_equal(np.asarray(state.info["steps"]), obs[:, 0])
+    n_term += int(np.sum(done * (1 - trunc)))
+    n_trunc += int(np.sum(trunc))
+    t_prev, len_prev = obs[:, 0], obs[:, 1]
+  assert n_term > 5 and n_trunc > 5
+
+
+def _tiny_ppo(**overrides):
+  settings = {"num_envs": 4, "unroll_length": 7, "num_minibatches": 2, "episode_length": 5,
+              "full_reset": True, "network.lstm_sizes": (4,),
+              "network.policy_hidden_sizes": (4,), "network.value_hidden_sizes": (4,)}
+  cfg = ppo_lib.make_config("bor", **{**settings, **overrides})
+  return ppo_lib.make_ppo(ClockEnv(), cfg), cfg
+
+
+def test_carry_resets_exactly_at_episode_starts_and_stored_carries_align():
+  ppo, cfg = _tiny_ppo()
+  ts = ppo.init(jax.random.PRNGKey(0))
+  # Non-trivial weights so the carry matters.
+  params = jax.tree.map(lambda x: x * 4.0 + 0.3, ts.params["policy"])
+  norm = ts.normalizer
+  unroll = jax.jit(ppo.unroll)
+  rs = ppo.reset(jax.random.PRNGKey(1))
+  r1, rs, _ = unroll(params, norm, rs, jax.random.PRNGKey(2))
+  r2, rs, _ = unroll(params, norm, rs, jax.random.PRNGKey(3))
+  T, B = cfg.unroll_length, cfg.num_envs
+  cat = lambda f: np.concatenate([np.asarray(f(r1.transitions)), np.asarray(f(r2.transitions))])
+  obs, action = cat(lambda t: t.obs["state"]), cat(lambda t: t.action)
+  logp_stored, start = cat(lambda t: t.behavior_log_prob), cat(lambda t: t.episode_start)
+  done = cat(lambda t: t.termination + t.truncation)
+
+  # Episode starts: step 0, then exactly the steps after a done; and t = 0 in the obs there.
+  expected_start = np.concatenate([np.ones((1, B)), done[:-1]])
+  np.testing.assert_array_equal(start, expected_start)
+  np.testing.assert_array_equal(obs[:, :, 0] == 0.0, start > 0)
+  assert np.sum(start[1:T]) >= 2 and np.sum(start[T + 1:]) >= 2  # boundaries inside sequences
+
+  apply = jax.jit(ppo.networks.actor.apply)
+  zero = networks_lib.init_carry(cfg.network)
+  for b in range(B):
+    carry = zero
+    for t in range(2 * T):
+      if t == 0 or done[t - 1, b]:
+        carry = zero
+      if t == T:  # the stored initial carry of the 2nd sequence is the carry step T consumed
+        for got, want in zip(jax.tree.leaves(r2.initial_carry), jax.tree.leaves(carry)):
+          np.testing.assert_allclose(np.asarray(got)[b], np.asarray(want), rtol=1e-5, atol=1e-6)
+      carry, mean, log_std = apply(params, carry, jnp.asarray(obs[t, b]))
+      logp = networks_lib.gaussian_log_prob(jnp.asarray(action[t, b]), mean, log_std)
+      np.testing.assert_allclose(float(logp), logp_stored[t, b], rtol=1e-5, atol=1e-5)
+  for leaf in jax.tree.leaves(r1.initial_carry):
+    np.testing.assert_array_equal(np.asarray(leaf), 0.0)
+
+  # The loss's replay from the stored carry reproduces the behaviour log-probs (ratio = 1) ...
+  for r in (r1, r2):
+    mean, log_std = losses.replay_policy(ppo.networks, params, r.transitions.obs["state"],
+                                         r.transitions.episode_start, r.initial_carry)
+    logp = networks_lib.gaussian_log_prob(r.transitions.action, mean, log_std)
+    np.testing.assert_allclose(logp, r.transitions.behavior_log_prob, rtol=1e-5, atol=1e-5)
+  # ... and would not without the resets (so the check above can fail).
+  mean, log_std = losses.replay_policy(ppo.networks, params, r2.transitions.obs["state"],
+                                       jnp.zeros((T, B)), r2.initial_carry)
+  logp = networks_lib.gaussian_log_prob(r2.transitions.action, mean, log_std)
+  assert float(jnp.max(jnp.abs(logp - r2.transitions.behavior_log_prob))) > 1e-3
+
+
+def test_minibatches_shuffle_envs_not_time():
+  """Each minibatch holds whole T-step sequences of distinct envs, with their own carries."""
+  ppo, cfg = _tiny_ppo(num_envs=8, num_minibatches=4)
+  ts = ppo.init(jax.random.PRNGKey(0))
+  rs = ppo.reset(jax.random.PRNGKey(1))
+  r, _, _ = jax.jit(ppo.unroll)(ts.params["policy"], ts.normalizer, rs, jax.random.PRNGKey(2))
+  # Give each env a distinct carry and bootstrap obs so we can follow it.
+  tag = jnp.arange(cfg.num_envs, dtype=jnp.float32)
+  r = r._replace(initial_carry=jax.tree.map(lambda x: x + tag[:, None], r.initial_carry),
+                 bootstrap_obs={k: v.at[:, 0].set(tag) for k, v in r.bootstrap_obs.items()})
+  T, B, M = cfg.unroll_length, cfg.num_envs, cfg.num_minibatches
+  seen = set()
+  for seed in range(3):
+    mb = ppo_lib.shuffle_minibatches(r, jax.random.PRNGKey(seed), M)
+    obs = np.asarray(mb.transitions.obs["state"])
+    assert obs.shape == (M, T, B // M, 3)
+    envs = np.asarray(mb.bootstrap_obs["state"][..., 0]).astype(int)  # [M, B / M]
+    assert sorted(envs.ravel().tolist()) == list(range(B))
+    seen.add(tuple(envs.ravel().tolist()))
+    for m in range(M):
+      for j, b in enumerate(envs[m]):
+        # The whole [T] sequence of env b, in time order, and its carry, moved together.
+        np.testing.assert_array_equal(obs[m, :, j], np.asarray(r.transitions.obs["state"][:, b]))
+        np.testing.assert_array_equal(np.asarray(mb.transitions.action[m, :, j]),
+                                      np.asarray(r.transitions.action[:, b]))
+        for leaf in jax.tree.leaves(mb.initial_carry):
+          np.testing.assert_array_equal(np.asarray(leaf[m, j]), float(b))
+  assert len(seen) == 3  # different keys, different env orders

@@ -1,0 +1,155 @@
+"""Training behaviour: the supervised loss pulls the policy to the oracle; checkpoints, export,
+the CLI and --resume."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from train import checkpoint
+from train import envs
+from train import networks as networks_lib
+from train import ppo as ppo_lib
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = {"network.lstm_sizes": (16, 16), "network.policy_hidden_sizes": (32,),
+        "network.value_hidden_sizes": (32, 32)}
+
+
+def _oracle_error(result, env, num_envs=32, steps=20):
+  """Mean |policy mean - (tau* - tau_b)| along trajectories driven by the oracle itself, so both
+  policies are scored on the same states and histories."""
+  policy = jax.jit(ppo_lib.make_policy(result.ppo, result.training_state))
+  reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+  state = reset(jax.random.split(jax.random.PRNGKey(123), num_envs))
+  carry = networks_lib.init_carry(result.ppo.networks.config, (num_envs,))
+  errors = []
+  for _ in range(steps):
+    target = ppo_lib.sup_target(state.info, residual=True)
+    carry, mean = policy(carry, state.obs)
+    errors.append(jnp.mean(jnp.abs(mean - target)))
+    state = step(state, target)
+  return float(jnp.mean(jnp.stack(errors)))
+
+
+def test_supervision_reaches_oracle_far_faster_than_rl_alone():
+  env = envs.make("point_mass_oracle", residual=True)
+  common = dict(num_envs=16, unroll_length=8, num_minibatches=2, num_updates_per_batch=4,
+                episode_length=50, num_timesteps=16 * 8 * 25, learning_rate=1e-3, seed=0, **TINY)
+  errors = {}
+  for method in ("bor", "resrl"):
+    cfg = ppo_lib.make_config(method, **common)
+    result = ppo_lib.train(env, cfg)
+    errors[method] = _oracle_error(result, env)
+    if method == "bor":
+      untrained = ppo_lib.TrainResult(result.ppo.init(jax.random.PRNGKey(0)), result.ppo, [])
+      errors["untrained"] = _oracle_error(untrained, env)
+  print(errors)
+  # Untrained, the residual is ~0, so the error is |tau* - tau_b| itself.
+  assert errors["untrained"] > 0.6
+  # Measured (seed 0): untrained 0.61, bor 0.21, resrl 2.0 N (RL alone drifts away).
+  assert errors["bor"] < 0.5 * errors["untrained"]
+  assert errors["bor"] < 0.25 * errors["resrl"]
+
+
+def _tiny_cfg(**kw):
+  return ppo_lib.make_config("bor", num_envs=4, unroll_length=8, num_minibatches=2,
+                             episode_length=20, num_timesteps=4 * 8 * 3, **{**TINY, **kw})
+
+
+def test_checkpoint_roundtrip_and_export_give_identical_actions(tmp_path):
+  cfg = _tiny_cfg()
+  env = envs.make("point_mass_oracle", residual=cfg.residual)
+  result = ppo_lib.train(env, cfg)
+  ts, ppo = result.training_state, result.ppo
+  step = checkpoint.save(str(tmp_path), ts, ppo_lib.config_to_dict(cfg))
+  assert step == int(ts.env_steps) == 96
+  assert checkpoint.latest_step(str(tmp_path)) == 96
+  restored, saved_cfg = checkpoint.restore(str(tmp_path), ppo.init(jax.random.PRNGKey(9)))
+  assert ppo_lib.config_from_dict(saved_cfg) == cfg
+  for a, b in zip(jax.tree.leaves(ts), jax.tree.leaves(restored)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+  export_dir = str(tmp_path / "export")
+  networks_lib.export_policy(export_dir, ppo.networks, ts.params["policy"],
+                             ts.normalizer["state"], cfg.normalize_observations)
+  exported = networks_lib.load_exported(export_dir)
+  pol_a = jax.jit(ppo_lib.make_policy(ppo, ts))
+  pol_b = jax.jit(ppo_lib.make_policy(ppo, restored))
+  state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(5), 3))
+  step_env = jax.jit(jax.vmap(env.step))
+  ca = cb = networks_lib.init_carry(cfg.network, (3,))
+  cc = exported.init_carry((3,))
+  for _ in range(10):
+    ca, act_a = pol_a(ca, state.obs)
+    cb, act_b = pol_b(cb, state.obs)
+    cc, act_c = exported.policy_fn(cc, state.obs["state"])
+    np.testing.assert_array_equal(np.asarray(act_a), np.asarray(act_b))
+    np.testing.assert_array_equal(np.asarray(act_a), np.asarray(act_c))
+    state = step_env(state, act_a)
+  assert float(jnp.max(jnp.abs(act_a))) > 1e-3
+
+  # Training on from the restored state is the same computation as from the original.
+  rs = ppo.reset(jax.random.PRNGKey(3))
+  ts_a, _, _ = ppo.training_step(ts, rs)
+  ts_b, _, _ = ppo.training_step(restored, rs)
+  for a, b in zip(jax.tree.leaves(ts_a.params), jax.tree.leaves(ts_b.params)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_unknown_robot_lists_known_envs():
+  with pytest.raises(KeyError) as e:
+    envs.make("no_such_robot")
+  assert "point_mass_oracle" in str(e.value)
+
+
+def _run_cli(out, timesteps, *extra):
+  cmd = [sys.executable, "-m", "train.run", "--robot", "point_mass_oracle", "--num-envs", "4",
+         "--num-timesteps", str(timesteps), "--seed", "0", "--out", str(out),
+         "--set", "unroll_length=8", "--set", "num_minibatches=2", "--set", "episode_length=20",
+         "--set", "checkpoint_every=3", "--set", "network.lstm_sizes=16,16",
+         "--set", "network.policy_hidden_sizes=32", "--set", "network.value_hidden_sizes=32,32",
+         *extra]
+  proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+  assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+  return proc.stdout
+
+
+def _metrics(out):
+  with open(os.path.join(out, "metrics.jsonl")) as f:
+    return [json.loads(line) for line in f]
+
+
+def test_cli_tiny_run_then_resume(tmp_path):
+  out = tmp_path / "run"
+  stdout = _run_cli(out, 4 * 8 * 7, "--method", "bor", "--beta", "0.5")
+  assert "steps/s" in stdout and "return" in stdout and "success" in stdout
+  cfg = json.load(open(out / "config.json"))
+  assert cfg["method"] == "bor" and cfg["w_sup"] == 10.0 and cfg["num_envs"] == 4
+  assert cfg["env_kwargs"] == {"beta": 0.5} and cfg["network"]["lstm_sizes"] == [16, 16]
+  m = _metrics(out)
+  assert [r["env_steps"] for r in m] == [32 * i for i in range(1, 8)]
+  assert all(np.isfinite(r["loss/total"]) for r in m)
+  assert m[-1]["episode/return"] is not None  # episodes of 20 steps finished
+  # Every 3 updates, plus the end.
+  assert sorted(int(s) for s in os.listdir(out / "checkpoints")) == [96, 192, 224]
+  assert any(f.startswith("events") for f in os.listdir(out / "tb"))
+  exported = networks_lib.load_exported(str(out / "export"))
+  assert exported.config["robot"] == "point_mass_oracle" and exported.config["env_steps"] == 224
+  _, action = exported.policy_fn(exported.init_carry(), jnp.zeros(6))
+  assert action.shape == (2,) and bool(jnp.all(jnp.isfinite(action)))
+
+  stdout = _run_cli(out, 4 * 8 * 10, "--resume")
+  assert "resumed from" in stdout
+  m = _metrics(out)
+  steps = [r["env_steps"] for r in m]
+  assert steps == [32 * i for i in range(1, 11)]
+  assert [r["update"] for r in m] == list(range(1, 11))
+  assert json.load(open(out / "config.json"))["num_timesteps"] == 320
+  assert 320 in [int(s) for s in os.listdir(out / "checkpoints")]
+  assert networks_lib.load_exported(str(out / "export")).config["env_steps"] == 320
