@@ -1,0 +1,289 @@
+"""The inverse-dynamics whole-body controller: (dynamics, references, gains) -> (torques, diagnostics).
+
+One code path serves the base policy (nominal model, noisy state) and the oracle (true model and
+state): the caller decides which `Dynamics` it passes. Nothing here is cached from a model.
+
+Tasks (paper, "Whole-body Robot Control"; Englsberger et al. 2018):
+
+* CoM: the DCM tracking law, eq. (4),  v = v_ref + (I + b K_ξ)(ξ − ξ_ref), gives the VRP to
+  command; eq. (5), F = m/b² (x − v), is the total force on the CoM, so the CoM task asks for
+  ẍ = F/m:  J_com q̈ + J̇_com q̇ = (x − v)/b².
+* Swing foot: J_foot q̈ + J̇q̇ = a_ref + K_p (p_ref − p) + K_d (ṗ_ref − ṗ) (position and yaw).
+* Stance foot: J_foot q̈ + J̇q̇ = −K_d,stance ṗ (held, drift damped).
+* Torso orientation: upright with the feet's mean yaw, PD on the rotation error.
+* Posture: joint PD towards the home posture, with a small weight (arms, if modelled, too).
+* Regularization of q̈ and of the contact forces.
+
+A solve whose result is non-finite or violates its constraints is replaced by a joint PD with
+gravity compensation; the event is flagged in the diagnostics and never emits NaN.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wbc_jax import qp as qplib
+
+GRAVITY = 9.81
+
+
+@dataclasses.dataclass(frozen=True)
+class WBCConfig:
+  """Gains and weights (hashable, so it can be a static argument of `jit`).
+
+  Gains are given as natural frequencies ω (rad/s) and damping ratios, so that one set of defaults
+  serves robots of 5 kg and of 70 kg: K_p = ω², K_d = 2 ζ ω.
+  """
+
+  com_height: float  # Δz of the DCM (m); b = sqrt(Δz / g)
+  q_home: tuple  # (nu,) actuated joint positions of the home posture (posture task, fallback)
+  actuated_dofs: tuple  # (nu,) dof addresses of the actuators
+  actuated_qpos: tuple  # (nu,) qpos addresses of the actuated joints
+  torque_limits: tuple  # (nu,) Nm
+  n_contacts_per_foot: int
+  k_xi: float = 3.0  # K_ξ (1/s), DCM error decays as exp(−K_ξ t)
+  foot_omega: float = 40.0
+  foot_rot_omega: float = 30.0
+  stance_damping: float = 20.0  # 1/s, on the stance foot's velocity
+  torso_omega: float = 25.0
+  posture_omega: float = 8.0
+  zeta: float = 1.0
+  w_com: float = 1.0
+  w_swing: float = 1.0
+  w_swing_rot: float = 0.3
+  w_stance: float = 30.0
+  w_torso: float = 0.5
+  w_posture: float = 0.01
+  w_qacc: float = 1e-5
+  w_force: float = 1e-2
+  w_torque: float = 1e-2  # on τ/τ_max: makes the torques (not just the cost) well determined
+  mu: float = 1.0  # nominal friction coefficient (the caller may pass the model's)
+  f_min: float = 0.01  # per stance contact point, as a share of the robot's weight
+  f_max: float = 1.5  # per stance contact point, as a share of the robot's weight
+  iterations: int = 20  # fixed qpax budget (see `wbc_jax.qp.solve`)
+  eq_tol: float = 1e-3  # accepted equality residual (share of the weight)
+  ineq_tol: float = 1e-2  # accepted constraint violation (share of weight / of torque limit)
+  fallback_omega: float = 15.0
+
+  @classmethod
+  def for_robot(cls, robot, **overrides) -> "WBCConfig":
+    """Defaults for a `robots.Robot` (same code path for all robots; no per-robot tuning here)."""
+    m = robot.mj_model
+    qadr = [int(m.jnt_qposadr[m.actuator_trnid[a, 0]]) for a in range(m.nu)]
+    kw = dict(
+        com_height=float(robot.com_height),
+        q_home=tuple(float(robot.home_qpos[i]) for i in qadr),
+        actuated_dofs=tuple(int(i) for i in robot.actuator_dof_adr),
+        actuated_qpos=tuple(qadr),
+        torque_limits=tuple(float(t) for t in robot.torque_limits),
+        n_contacts_per_foot=int(robot.n_contacts_per_foot),
+        mu=float(m.pair_friction[0, 0]) if m.npair else 1.0,
+    )
+    kw.update(overrides)
+    cfg = cls(**kw)
+    if not cfg.com_height > 0:
+      raise ValueError(f"com_height must be positive, got {cfg.com_height}")
+    if cfg.iterations < 1:
+      raise ValueError("iterations must be >= 1")
+    return cfg
+
+  @property
+  def b(self) -> float:
+    return float(np.sqrt(self.com_height / GRAVITY))
+
+
+class TaskReferences(NamedTuple):
+  """What the WBC tracks, per control step (world frame). Side order: left, right.
+
+  Attributes:
+    dcm: (3,) ξ_ref.
+    vrp: (3,) v_ref.
+    foot_pos: (2, 3) foot (sole centre) position reference.
+    foot_vel: (2, 3), foot_acc: (2, 3).
+    foot_yaw: (2,) foot yaw reference (rad), foot_yaw_rate: (2,).
+    stance: (2,) 1.0 where the foot carries load (stance), 0.0 in swing.
+  """
+
+  dcm: jax.Array
+  vrp: jax.Array
+  foot_pos: jax.Array
+  foot_vel: jax.Array
+  foot_acc: jax.Array
+  foot_yaw: jax.Array
+  foot_yaw_rate: jax.Array
+  stance: jax.Array
+
+
+class Diagnostics(NamedTuple):
+  dcm_error: jax.Array  # () ‖ξ − ξ_ref‖ (m)
+  foot_error: jax.Array  # (2,) ‖p − p_ref‖ per foot (m)
+  vrp_command: jax.Array  # (3,) v of eq. (4)
+  com_acc_des: jax.Array  # (3,) F/m of eq. (5)
+  contact_forces: jax.Array  # (2, n_c, 3) N
+  qacc: jax.Array  # (nv,)
+  eq_residual: jax.Array  # () relative
+  ineq_violation: jax.Array  # () relative
+  fallback: jax.Array  # () bool: the QP result was rejected
+  saturation: jax.Array  # () share of joints at their torque limit
+
+
+def _rotz(yaw):
+  c, s = jnp.cos(yaw), jnp.sin(yaw)
+  z, o = jnp.zeros_like(yaw), jnp.ones_like(yaw)
+  return jnp.stack([jnp.stack([c, -s, z]), jnp.stack([s, c, z]), jnp.stack([z, z, o])])
+
+
+def rotation_error(R_des, R):
+  """World-frame rotation error vee(½(R_d Rᵀ − R R_dᵀ)); ≈ the rotation vector for small errors."""
+  E = R_des @ R.T
+  S = 0.5 * (E - E.T)
+  return jnp.stack([S[2, 1], S[0, 2], S[1, 0]])
+
+
+def dcm_law(com, com_vel, dcm_ref, vrp_ref, b, k_xi):
+  """Eqs. (1), (4), (5): measured DCM, commanded VRP, and the CoM acceleration F/m."""
+  xi = com + b * com_vel  # eq. (1)
+  v = vrp_ref + (1.0 + b * k_xi) * (xi - dcm_ref)  # eq. (4)
+  acc = (com - v) / b**2  # eq. (5) divided by m
+  return xi, v, acc
+
+
+def build_qp(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
+  """Stacks tasks and limits into a fixed-shape QP. Returns (qp, aux) with aux for diagnostics."""
+  dtype = dyn.M.dtype
+  nv = dyn.qvel.shape[0]
+  nc = 2 * cfg.n_contacts_per_foot
+  act = jnp.array(cfg.actuated_dofs)
+  tau_max = jnp.asarray(cfg.torque_limits, dtype)
+  mass = dyn.mass
+  f_scale = mass * GRAVITY
+  b = cfg.b
+  kp = lambda w: w * w
+  kd = lambda w: 2.0 * cfg.zeta * w
+  h = dyn.h - dyn.qfrc_passive  # bias minus passive (damping) forces
+
+  def rows(J):  # (k, nv) task on q̈ -> (k, n) with a zero force block
+    return jnp.concatenate([J, jnp.zeros((J.shape[0], 3 * nc), dtype)], axis=1)
+
+  # CoM from the DCM law.
+  xi, v_cmd, com_acc = dcm_law(dyn.com, dyn.com_vel, ref.dcm, ref.vrp, b, cfg.k_xi)
+  objectives = [qplib.least_squares(rows(dyn.J_com), com_acc - dyn.Jdot_qdot_com, cfg.w_com)]
+
+  # Feet: swing tracking or stance hold, same rows either way.
+  foot_vel6 = jnp.einsum("fkv,v->fk", dyn.J_foot, dyn.qvel)  # (2, 6)
+  for f in range(2):
+    s = ref.stance[f]
+    p, v, w = dyn.foot_pos[f], foot_vel6[f, :3], foot_vel6[f, 3:]
+    a_swing = (ref.foot_acc[f] + kp(cfg.foot_omega) * (ref.foot_pos[f] - p)
+               + kd(cfg.foot_omega) * (ref.foot_vel[f] - v))
+    w_ref = jnp.array([0.0, 0.0, 1.0], dtype) * ref.foot_yaw_rate[f]
+    e_rot = rotation_error(_rotz(ref.foot_yaw[f]), dyn.foot_rot[f])
+    al_swing = kp(cfg.foot_rot_omega) * e_rot + kd(cfg.foot_rot_omega) * (w_ref - w)
+    a_lin = s * (-cfg.stance_damping * v) + (1.0 - s) * a_swing
+    a_ang = s * (-cfg.stance_damping * w) + (1.0 - s) * al_swing
+    target = jnp.concatenate([a_lin, a_ang]) - dyn.Jdot_qdot_foot[f]
+    wt = jnp.concatenate([
+        jnp.full((3,), s * cfg.w_stance + (1.0 - s) * cfg.w_swing, dtype),
+        jnp.full((3,), s * cfg.w_stance + (1.0 - s) * cfg.w_swing_rot, dtype)])
+    objectives.append(qplib.least_squares(rows(dyn.J_foot[f]), target, wt))
+
+  # Torso upright, facing the feet's mean yaw.
+  yaw = jnp.arctan2(jnp.sum(jnp.sin(ref.foot_yaw)), jnp.sum(jnp.cos(ref.foot_yaw)))
+  e_torso = rotation_error(_rotz(yaw), dyn.torso_rot)
+  a_torso = kp(cfg.torso_omega) * e_torso - kd(cfg.torso_omega) * dyn.torso_angvel
+  objectives.append(qplib.least_squares(rows(dyn.J_torso_rot), a_torso - dyn.Jdot_qdot_torso,
+                                        cfg.w_torso))
+
+  # Posture on the actuated joints.
+  q_act = dyn.qpos[jnp.array(cfg.actuated_qpos)]
+  qd_act = dyn.qvel[act]
+  S = jnp.zeros((act.shape[0], nv), dtype).at[jnp.arange(act.shape[0]), act].set(1.0)
+  a_post = kp(cfg.posture_omega) * (jnp.asarray(cfg.q_home, dtype) - q_act) \
+      - kd(cfg.posture_omega) * qd_act
+  objectives.append(qplib.least_squares(rows(S), a_post, cfg.w_posture))
+  objectives.append(qplib.regularization(jnp.concatenate([
+      jnp.full((nv,), cfg.w_qacc, dtype), jnp.full((3 * nc,), cfg.w_force, dtype)])))
+
+  # Floating-base dynamics, rows scaled by the weight.
+  J = dyn.J_contact.reshape(nc * 3, nv)  # (3 nc, nv)
+  JT_scaled = J.T * f_scale  # (nv, 3 nc): generalized force of f̃
+  A_eq = jnp.concatenate([dyn.M[:6], -JT_scaled[:6]], axis=1) / f_scale
+  b_eq = -h[:6] / f_scale
+  stance_pts = jnp.repeat(ref.stance, cfg.n_contacts_per_foot).astype(dtype)
+  mu = cfg.mu if mu is None else mu
+  contact = qplib.friction_and_normal_limits(nc, nv, jnp.asarray(mu, dtype), stance_pts,
+                                             jnp.asarray(cfg.f_min, dtype),
+                                             jnp.asarray(cfg.f_max, dtype))
+  # Torque limits, each row scaled by its limit.
+  torque = qplib.torque_limits(dyn.M[act] / tau_max[:, None], JT_scaled[act] / tau_max[:, None],
+                               h[act] / tau_max, jnp.ones_like(tau_max))
+  # Effort: ‖τ/τ_max‖², which also fixes the internal contact forces that the tasks leave free.
+  objectives.append(qplib.least_squares(torque.G[: act.shape[0]], -h[act] / tau_max, cfg.w_torque))
+  problem = qplib.stack(objectives, [contact, torque], qplib.Constraint(A_eq, b_eq))
+  aux = dict(xi=xi, v_cmd=v_cmd, com_acc=com_acc, JT_scaled=JT_scaled, h=h, f_scale=f_scale,
+             q_act=q_act, qd_act=qd_act)
+  return problem, aux
+
+
+def torques_from_solution(dyn, cfg: WBCConfig, x):
+  """τ = S (M q̈ + h − q_passive − Jᵀ f) for a QP solution x = [q̈, f̃]. Returns (nu,)."""
+  nv = dyn.qvel.shape[0]
+  act = jnp.array(cfg.actuated_dofs)
+  f = x[nv:] * dyn.mass * GRAVITY
+  J = dyn.J_contact.reshape(-1, nv)
+  h = dyn.h - dyn.qfrc_passive
+  return (dyn.M[act] @ x[:nv] + h[act] - J[:, act].T @ f)
+
+
+def control(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
+  """The whole-body controller.
+
+  Args:
+    dyn: a `wbc_jax.Dynamics` (from MJX or plain MuJoCo), of the model this controller believes in.
+    ref: task references (see `TaskReferences`; `from_planner` builds them from `mjx_dcm`).
+    cfg: gains, weights and the robot's static description.
+    mu: optional friction coefficient(s) of the contacts (default `cfg.mu`).
+
+  Returns:
+    (torques (nu,), Diagnostics). Torques are clipped to the limits and always finite.
+  """
+  dtype = dyn.M.dtype
+  problem, aux = build_qp(dyn, ref, cfg, mu)
+  sol = qplib.solve(problem, cfg.iterations)
+  nv = dyn.qvel.shape[0]
+  nc = 2 * cfg.n_contacts_per_foot
+  act = jnp.array(cfg.actuated_dofs)
+  tau_max = jnp.asarray(cfg.torque_limits, dtype)
+  qacc, f_tilde = sol.x[:nv], sol.x[nv:]
+  tau_qp = torques_from_solution(dyn, cfg, sol.x)
+
+  ok = (sol.finite & jnp.all(jnp.isfinite(tau_qp)) & (sol.eq_residual < cfg.eq_tol)
+        & (sol.ineq_violation < cfg.ineq_tol))
+  # Fallback: joint PD with gravity compensation, gains scaled by each joint's inertia.
+  w = cfg.fallback_omega
+  m_jj = dyn.M[act, act]
+  tau_fb = aux["h"][act] + m_jj * (w * w * (jnp.asarray(cfg.q_home, dtype) - aux["q_act"])
+                                   - 2.0 * w * aux["qd_act"])
+  tau_fb = jnp.where(jnp.isfinite(tau_fb), tau_fb, 0.0)
+  tau = jnp.where(ok, tau_qp, tau_fb)
+  tau = jnp.clip(tau, -tau_max, tau_max)
+
+  forces = jnp.where(ok, f_tilde, 0.0).reshape(2, cfg.n_contacts_per_foot, 3) * aux["f_scale"]
+  diag = Diagnostics(
+      dcm_error=jnp.linalg.norm(aux["xi"] - ref.dcm),
+      foot_error=jnp.linalg.norm(dyn.foot_pos - ref.foot_pos, axis=-1),
+      vrp_command=aux["v_cmd"],
+      com_acc_des=aux["com_acc"],
+      contact_forces=forces,
+      qacc=jnp.where(ok, qacc, 0.0),
+      eq_residual=jnp.where(sol.finite, sol.eq_residual, jnp.inf),
+      ineq_violation=jnp.where(sol.finite, sol.ineq_violation, jnp.inf),
+      fallback=~ok,
+      saturation=jnp.mean(jnp.abs(tau) >= 0.999 * tau_max),
+  )
+  return tau, diag

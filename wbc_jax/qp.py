@@ -1,0 +1,150 @@
+"""The whole-body QP: tasks, limits, and a fixed-iteration `qpax` solve.
+
+Decision variables (fixed size for every contact state):
+
+    x = [q̈ (nv), f̃ (n_contacts * 3)],   f = f_scale · f̃,
+
+where f are the world-frame contact forces at the contact points, scaled by `f_scale` (the robot's
+weight) so that both blocks of x are O(1) and the float32 KKT system stays well conditioned.
+Joint torques are eliminated: τ = S (M q̈ + h − Jᵀ f), with S selecting the actuated rows.
+
+Equalities (the floating-base rows of M q̈ + h = Sᵀ τ + Jᵀ f):
+
+    M_base q̈ − J_base ᵀ f = −h_base.
+
+Inequalities (G x ≤ g), for every contact point c with stance flag s_c ∈ {0, 1}:
+
+    ±f_x − μ̂ f_z ≤ 0,  ±f_y − μ̂ f_z ≤ 0      (linearized friction cone, μ̂ = μ/√2, inner pyramid)
+    −f_z ≤ −s_c f_min,   f_z ≤ s_c f_max        (unilateral; zero force in swing)
+    ±(M_act q̈ − J_actᵀ f) ≤ τ_max ∓ h_act      (joint torque limits)
+
+A swing foot keeps its rows with zero-force bounds, so shapes never change under `vmap`.
+
+Cost: Σ_i w_i ‖A_i x − b_i‖² + regularization, built from `Objective`s (mink style: each task
+returns its Hessian and gradient, `build_qp` stacks them).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import qpax
+
+
+class Objective(NamedTuple):
+  """Quadratic cost ½ xᵀ H x + cᵀ x."""
+
+  H: jax.Array  # (n, n)
+  c: jax.Array  # (n,)
+
+  def __add__(self, other):  # noqa: D105
+    return Objective(self.H + other.H, self.c + other.c)
+
+
+class Constraint(NamedTuple):
+  """Linear constraint block: G x ≤ h (inequality) or A x = b (equality)."""
+
+  G: jax.Array  # (p, n)
+  h: jax.Array  # (p,)
+
+
+class QP(NamedTuple):
+  """A QP in qpax's form: min ½xᵀQx + qᵀx  s.t.  A x = b,  G x ≤ h."""
+
+  Q: jax.Array
+  q: jax.Array
+  A: jax.Array
+  b: jax.Array
+  G: jax.Array
+  h: jax.Array
+
+
+def least_squares(A: jax.Array, b: jax.Array, weight) -> Objective:
+  """Task ‖A x − b‖²_W as an Objective (factor 2 absorbed: H = 2 AᵀWA, c = −2 AᵀWb).
+
+  Args:
+    A: (k, n) task Jacobian in the decision variables.
+    b: (k,) task target.
+    weight: scalar or (k,) row weights.
+  """
+  w = jnp.broadcast_to(jnp.asarray(weight, A.dtype), b.shape)
+  Aw = A * w[:, None]
+  return Objective(2.0 * A.T @ Aw, -2.0 * Aw.T @ b)
+
+
+def regularization(weights: jax.Array) -> Objective:
+  """Diagonal Tikhonov term Σ w_i x_i² (keeps Q positive definite). weights: (n,)."""
+  return Objective(2.0 * jnp.diag(weights), jnp.zeros_like(weights))
+
+
+def friction_and_normal_limits(n_contacts: int, nv: int, mu: jax.Array, stance: jax.Array,
+                               f_min: jax.Array, f_max: jax.Array) -> Constraint:
+  """Friction pyramid and unilateral normal-force rows, 6 per contact point (in f̃ units).
+
+  Args:
+    n_contacts: total contact points (both feet).
+    nv: dofs (q̈ block width).
+    mu: () or (n_contacts,) friction coefficients.
+    stance: (n_contacts,) 1.0 where the point may carry load, 0.0 in swing.
+    f_min, f_max: () normal force bounds per point in stance (f̃ units).
+  """
+  mu_hat = jnp.broadcast_to(mu, (n_contacts,)) / jnp.sqrt(2.0)
+  rows = jnp.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0],
+                    [0.0, 0.0, -1.0], [0.0, 0.0, 1.0]], dtype=stance.dtype)
+  # Per contact, (6, 3) block: friction rows get −μ̂ on f_z.
+  blocks = jnp.broadcast_to(rows, (n_contacts, 6, 3))
+  fz_coef = jnp.stack([-mu_hat, -mu_hat, -mu_hat, -mu_hat,
+                       jnp.zeros_like(mu_hat), jnp.zeros_like(mu_hat)], axis=1)
+  blocks = blocks.at[:, :, 2].add(fz_coef)
+  eye = jnp.eye(n_contacts, dtype=stance.dtype)
+  G_f = jnp.einsum("ij,iab->iajb", eye, blocks).reshape(n_contacts * 6, n_contacts * 3)
+  G = jnp.concatenate([jnp.zeros((n_contacts * 6, nv), stance.dtype), G_f], axis=1)
+  zeros = jnp.zeros_like(stance)
+  h = jnp.stack([zeros, zeros, zeros, zeros, -stance * f_min, stance * f_max], axis=1).ravel()
+  return Constraint(G, h)
+
+
+def torque_limits(M_act: jax.Array, JT_act: jax.Array, h_act: jax.Array,
+                  tau_max: jax.Array) -> Constraint:
+  """±τ ≤ τ_max with τ = M_act q̈ − JT_act f̃ + h_act.
+
+  Args:
+    M_act: (nu, nv) actuated rows of M.
+    JT_act: (nu, 3 n_contacts) actuated rows of Jᵀ, already multiplied by f_scale.
+    h_act: (nu,) actuated rows of the bias (and passive) forces.
+    tau_max: (nu,) torque limits.
+  """
+  T = jnp.concatenate([M_act, -JT_act], axis=1)
+  return Constraint(jnp.concatenate([T, -T], axis=0),
+                    jnp.concatenate([tau_max - h_act, tau_max + h_act]))
+
+
+def stack(objectives, inequalities, equality: Constraint) -> QP:
+  cost = objectives[0]
+  for o in objectives[1:]:
+    cost = cost + o
+  G = jnp.concatenate([c.G for c in inequalities], axis=0)
+  h = jnp.concatenate([c.h for c in inequalities], axis=0)
+  return QP(cost.H, cost.c, equality.G, equality.h, G, h)
+
+
+class Solution(NamedTuple):
+  x: jax.Array  # (n,)
+  eq_residual: jax.Array  # () ‖A x − b‖∞
+  ineq_violation: jax.Array  # () max(G x − h, 0)
+  finite: jax.Array  # () bool
+
+
+def solve(qp: QP, iterations: int) -> Solution:
+  """Solves `qp` with qpax's primal-dual interior point for exactly `iterations` steps.
+
+  qpax's `converged` flag is not used: in float32 it is almost never set at this size even when the
+  solution is accurate, so the budget is fixed (a tolerance of 0 never stops the loop early) and the
+  solve is judged by its residuals instead. Under `vmap` all lanes then do the same work.
+  """
+  x, *_ = qpax.solve_qp(qp.Q, qp.q, qp.A, qp.b, qp.G, qp.h, solver_tol=0.0, max_iter=iterations)
+  eq = jnp.max(jnp.abs(qp.A @ x - qp.b))
+  ineq = jnp.max(jnp.maximum(qp.G @ x - qp.h, 0.0))
+  return Solution(x, eq, ineq, jnp.all(jnp.isfinite(x)))
