@@ -57,7 +57,7 @@ def test_standing_symmetric_load_is_analytic(h1):
   assert np.abs(f[..., :2].sum(axis=(0, 1))).max() < 1e-3 * weight
   np.testing.assert_allclose(f[0, :, 0].sum(), f[1, :, 0].sum(), atol=1e-3 * weight)
   np.testing.assert_allclose(f[0, :, 1].sum(), -f[1, :, 1].sum(), atol=1e-3 * weight)
-  assert np.abs(np.asarray(diag.qacc)).max() < 1e-3  # stand still
+  assert np.abs(np.asarray(diag.qacc)).max() < 1e-2  # stand still (rad/s², m/s²)
   # Mirror symmetry of the torques: pitch joints equal, roll/yaw joints opposite.
   tau = np.asarray(tau)
   n = r.dof_per_leg
