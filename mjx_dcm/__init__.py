@@ -1,11 +1,14 @@
 """The DCM/VRP walking planner in JAX: velocity commands to DCM, CoM and foot references.
 
-    >>> import robots, mjx_dcm
+    >>> import jax, jax.numpy as jnp, robots, mjx_dcm
     >>> cfg = mjx_dcm.PlannerConfig.from_robot(robots.load("h1_2"))
     >>> planner = mjx_dcm.make_planner(cfg)
     >>> feet, yaws = mjx_dcm.standing_feet(robots.load("h1_2"))
     >>> state = planner.init(feet, yaws)
     >>> state, refs = jax.jit(planner.step)(state, jnp.array([0.2, 0., 0.]), 0.005)
+    >>> v_cmd, f_com = mjx_dcm.dcm_control(refs, xi_measured, com_measured, cfg)  # eqs. 4-5
+
+`python -m mjx_dcm.plot --robot h1_2 --command 0.2,0,0.2 --seconds 6 --out plan.png` draws a plan.
 
 Equations cite the paper's "DCM Trajectory Generation" section: eq. (1) the DCM, (2) its
 dynamics, (3) the closed form per phase, (4) the DCM tracking law, (5) the CoM force.

@@ -32,11 +32,6 @@ def clip_command(cfg, command: jax.Array):
   return out, clipped
 
 
-def _rot2(yaw):
-  c, s = jnp.cos(yaw), jnp.sin(yaw)
-  return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
-
-
 def step_displacement(command: jax.Array, step_duration) -> jax.Array:
   """Displacement of the heading frame over one step at a constant command, in the frame at the
   start of the step: the exact integral of R(wz t) (vx, vy) over [0, T].
@@ -67,8 +62,12 @@ def plan_footsteps(cfg, stance_pos: jax.Array, stance_yaw, stance_side, command:
   towards the other side, with the stance foot's yaw. Each step it moves by the command
   integrated over one step duration (`step_displacement`) and turns by wz T. Footstep j sits half
   a stance width to its side of the heading frame after j steps and takes its yaw. Sides
-  alternate, starting with the foot opposite `stance_side`. A zero command therefore gives
-  steps in place at the nominal stance width.
+  alternate, starting with the foot opposite `stance_side`.
+
+  Sideways, the leading foot (the one on the side of vy) steps out by 2 vy T and the trailing
+  foot closes to the nominal stance width, so the feet are never closer than `stance_width`
+  while the mean lateral velocity is still vy. A zero command gives steps in place at the
+  nominal stance width.
 
   Args:
     cfg: a `PlannerConfig`.
@@ -91,15 +90,19 @@ def plan_footsteps(cfg, stance_pos: jax.Array, stance_yaw, stance_side, command:
   centre0 = stance_pos[:2] - stance_sign * half_width * lateral0
 
   j = jnp.arange(1, n + 1, dtype=dtype)  # steps ahead
-  dyaw = command[2] * t_step
-  yaws = yaw0 + j * dyaw  # (n,)
-  disp = step_displacement(command, t_step)  # (2,), in the frame at the step's start
-  # The step from j-1 to j starts with yaw0 + (j-1) dyaw.
-  step_vecs = jnp.einsum("nij,j->ni", _rot2(yaws - dyaw), disp,
-                         precision=jax.lax.Precision.HIGHEST)  # (n, 2)
-  centres = centre0 + jnp.cumsum(step_vecs, axis=0)  # (n, 2)
   # Footstep j is on the stance side for even j, on the other side for odd j.
   signs = jnp.where(jnp.arange(1, n + 1) % 2 == 1, -stance_sign, stance_sign).astype(dtype)
+  dyaw = command[2] * t_step
+  yaws = yaw0 + j * dyaw  # (n,)
+  leading = signs * command[1] > 0.0
+  step_commands = jnp.stack([
+      jnp.broadcast_to(command[0], (n,)), jnp.where(leading, 2.0 * command[1], 0.0),
+      jnp.broadcast_to(command[2], (n,))], axis=-1)  # (n, 3)
+  disp = jax.vmap(step_displacement, in_axes=(0, None))(step_commands, t_step)  # (n, 2)
+  # The step from j-1 to j starts with yaw0 + (j-1) dyaw.
+  c, s = jnp.cos(yaws - dyaw), jnp.sin(yaws - dyaw)
+  step_vecs = jnp.stack([c * disp[:, 0] - s * disp[:, 1], s * disp[:, 0] + c * disp[:, 1]], -1)
+  centres = centre0 + jnp.cumsum(step_vecs, axis=0)  # (n, 2)
   lateral = jnp.stack([-jnp.sin(yaws), jnp.cos(yaws)], -1)  # (n, 2)
   xy = centres + (signs * half_width)[:, None] * lateral
   z = jnp.broadcast_to(stance_pos[2], (n,))

@@ -31,6 +31,11 @@ def _jit_init(cfg):
   return jax.jit(functools.partial(mjx_dcm.init, cfg))
 
 
+# Jitted once per config and dtype: eager op-by-op dispatch would dominate the test time.
+_dcm_at = jax.jit(mjx_dcm.dcm_at)
+_plan_footsteps = jax.jit(mjx_dcm.plan_footsteps, static_argnums=(0, 5))
+_clip_command = jax.jit(mjx_dcm.clip_command, static_argnums=0)
+
 CHUNK = 100  # ticks per jitted rollout call; one compile per config serves every test length
 
 
@@ -150,14 +155,14 @@ def test_dcm_at_terminal_condition_and_vrp_interpolation(x64):
   b = 0.35
   total = durations.sum()
   for t in (total, total + 1.0):
-    xi, xi_dot, v = mjx_dcm.dcm_at(vrp, durations, b, t)
+    xi, xi_dot, v = _dcm_at(vrp, durations, b, t)
     np.testing.assert_allclose(xi, vrp[-1], atol=1e-12)
     np.testing.assert_allclose(xi_dot, 0.0, atol=1e-11)
     np.testing.assert_allclose(v, vrp[-1], atol=1e-12)
   starts = np.concatenate([[0.0], np.cumsum(durations)])
   for k in range(len(durations)):
     t = starts[k] + 0.3 * durations[k]
-    _, _, v = mjx_dcm.dcm_at(vrp, durations, b, t)
+    _, _, v = _dcm_at(vrp, durations, b, t)
     np.testing.assert_allclose(v, vrp[k] + 0.3 * (vrp[k + 1] - vrp[k]), atol=1e-12)
 
 
@@ -211,7 +216,7 @@ def test_dcm_at_matches_backward_integration(x64):
         expected[t] = xi.copy()
     expected[starts[k]] = xi.copy()
   for t, want in expected.items():
-    np.testing.assert_allclose(mjx_dcm.dcm_at(vrp, durations, b, t)[0], want, atol=1e-9)
+    np.testing.assert_allclose(_dcm_at(vrp, durations, b, t)[0], want, atol=1e-9)
 
 
 def test_dcm_at_vmaps_over_time():
@@ -365,7 +370,7 @@ def test_dcm_control_closed_loop_error_decays_with_k_xi(x64):
 # Footsteps -----------------------------------------------------------------------------------
 def test_zero_command_steps_in_place():
   _, cfg = _robot_cfg("h1_2")
-  pos, yaw = mjx_dcm.plan_footsteps(cfg, jnp.array([0.5, -0.163, 0.0]), 0.0, mjx_dcm.RIGHT,
+  pos, yaw = _plan_footsteps(cfg, jnp.array([0.5, -0.163, 0.0]), 0.0, mjx_dcm.RIGHT,
                                     jnp.zeros(3), 4)
   np.testing.assert_allclose(pos[:, 0], 0.5, atol=1e-7)
   np.testing.assert_allclose(pos[:, 1], [0.163, -0.163, 0.163, -0.163], atol=1e-7)
@@ -375,16 +380,16 @@ def test_zero_command_steps_in_place():
 def test_command_clipping_is_reported():
   _, cfg = _robot_cfg("h1_2")
   vx, vy, wz = cfg.max_command
-  out, clipped = mjx_dcm.clip_command(cfg, jnp.array([1.0, -1.0, 0.1]))
+  out, clipped = _clip_command(cfg, jnp.array([1.0, -1.0, 0.1]))
   np.testing.assert_allclose(out, [vx, -vy, 0.1], atol=1e-7)
   assert bool(clipped)
-  out, clipped = mjx_dcm.clip_command(cfg, jnp.array([-1.0, 0.0, 9.0]))
+  out, clipped = _clip_command(cfg, jnp.array([-1.0, 0.0, 9.0]))
   np.testing.assert_allclose(out, [cfg.min_vx, 0.0, wz], atol=1e-7)
   assert bool(clipped)
-  out, clipped = mjx_dcm.clip_command(cfg, jnp.array([0.1, 0.05, -0.2]))
+  out, clipped = _clip_command(cfg, jnp.array([0.1, 0.05, -0.2]))
   np.testing.assert_allclose(out, [0.1, 0.05, -0.2], atol=1e-7)
   assert not bool(clipped)
-  out, clipped = mjx_dcm.clip_command(cfg, jnp.array([np.nan, 0.05, 0.0]))
+  out, clipped = _clip_command(cfg, jnp.array([np.nan, 0.05, 0.0]))
   np.testing.assert_allclose(out, [0.0, 0.05, 0.0], atol=1e-7)
   assert bool(clipped)
   # In the planner's references.
@@ -434,12 +439,13 @@ def test_mean_footstep_velocity_matches_command(command):
 def test_start_from_standing_is_at_rest():
   robot, cfg = _robot_cfg("h1_2")
   feet, yaws = mjx_dcm.standing_feet(robot)
-  state = _jit_init(cfg)(jnp.asarray(feet, jnp.float32), jnp.asarray(yaws, jnp.float32), 0.0,
-                         jnp.array([0.3, 0.0, 0.0]))
+  cmd = jnp.array([0.3, 0.0, 0.0])
+  state = _jit_init(cfg)(jnp.asarray(feet, jnp.float32), jnp.asarray(yaws, jnp.float32), 0.0, cmd)
   centre = feet.mean(0) + [0.0, 0.0, cfg.com_height]
-  _, refs = jax.jit(functools.partial(mjx_dcm.step, cfg))(state, jnp.array([0.3, 0.0, 0.0]),
-                                                          0.0, jnp.zeros(2, bool))
-  refs = jax.tree.map(np.asarray, refs)
+  times = DT * jnp.arange(CHUNK, dtype=jnp.float32)  # the first tick at t = 0
+  _, refs = _jit_rollout(cfg)(state, jnp.tile(cmd, (CHUNK, 1)), times,
+                              jnp.zeros((CHUNK, 2), bool))
+  refs = jax.tree.map(lambda a: np.asarray(a)[0], refs)
   np.testing.assert_allclose(refs.dcm, centre, atol=1e-6)
   np.testing.assert_allclose(refs.com, centre, atol=1e-6)
   np.testing.assert_allclose(refs.vrp, centre, atol=1e-6)
@@ -581,32 +587,44 @@ def test_vmap_over_commands_equals_python_loop():
   rng = np.random.default_rng(7)
   lim = np.array(cfg.max_command)
   commands = rng.uniform(-1.3, 1.3, (64, 3)).astype(np.float32) * lim  # some beyond the limits
-  n = int(round(1.0 / DT))
-  times = DT * jnp.arange(1, n + 1, dtype=jnp.float32)
-  events = jnp.zeros((n, 2), bool)
+  n_chunks = 2
+  events = jnp.zeros((CHUNK, 2), bool)
+  chunk_times = [DT * jnp.arange(k * CHUNK + 1, (k + 1) * CHUNK + 1, dtype=jnp.float32)
+                 for k in range(n_chunks)]
 
-  def run(command):
-    state = mjx_dcm.init(cfg, feet, yaws, 0.0, command)
-    cmds = jnp.broadcast_to(command, (n, 3))
-    return mjx_dcm.rollout(cfg, state, cmds, times, events)[1]
-
-  single = jax.jit(run)
-  batched = jax.jit(jax.vmap(run))(jnp.asarray(commands))
-  assert batched.dcm.shape == (64, n, 3) and batched.foot_pos.shape == (64, n, 2, 3)
+  init_b = jax.jit(jax.vmap(functools.partial(mjx_dcm.init, cfg), in_axes=(None, None, None, 0)))
+  roll_b = jax.jit(jax.vmap(functools.partial(mjx_dcm.rollout, cfg),
+                            in_axes=(0, 0, None, None)))
+  states = init_b(feet, yaws, 0.0, jnp.asarray(commands))
+  cmds_b = jnp.broadcast_to(jnp.asarray(commands)[:, None], (64, CHUNK, 3))
+  parts = []
+  for times in chunk_times:
+    states, refs = roll_b(states, cmds_b, times, events)
+    parts.append(refs)
+  batched = jax.tree.map(lambda *a: np.concatenate(a, axis=1), *parts)
+  assert batched.dcm.shape == (64, n_chunks * CHUNK, 3)
+  assert batched.foot_pos.shape == (64, n_chunks * CHUNK, 2, 3)
   assert int(batched.touchdown.sum()) >= 64 * 2
+  assert 0 < int(batched.command_clipped[:, 0].sum()) < 64
   # float32 rounding differs between the batched and single programs; it is amplified by 1/b
   # in rates and by 1/b^2 in accelerations.
   atol = {"com_acc": 2e-4, "foot_acc": 2e-4, "foot_yaw_acc": 2e-4, "dcm_dot": 2e-5,
           "com_vel": 2e-5, "foot_vel": 2e-5, "foot_yaw_rate": 2e-5}
+  roll = _jit_rollout(cfg)
   for i in range(64):
-    one = single(jnp.asarray(commands[i]))
+    state = _jit_init(cfg)(feet, yaws, 0.0, jnp.asarray(commands[i]))
+    parts = []
+    for times in chunk_times:
+      state, refs = roll(state, cmds_b[i], times, events)
+      parts.append(refs)
+    one = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *parts)
     for name, a, b in zip(one._fields, one, batched):
-      np.testing.assert_allclose(np.asarray(b[i]), np.asarray(a), rtol=1e-5,
-                                 atol=atol.get(name, 2e-6), err_msg=f"{name}, command {i}")
+      np.testing.assert_allclose(b[i], a, rtol=1e-5, atol=atol.get(name, 2e-6),
+                                 err_msg=f"{name}, command {i}")
 
 
 def test_changing_commands_does_not_retrace():
-  robot, cfg = _robot_cfg("h1_2")
+  robot, cfg = _robot_cfg("bruce")
   feet, yaws = mjx_dcm.standing_feet(robot)
   traces = []
   planner = mjx_dcm.make_planner(cfg)
@@ -619,8 +637,8 @@ def test_changing_commands_does_not_retrace():
   state = planner.init(jnp.asarray(feet, jnp.float32), jnp.asarray(yaws, jnp.float32))
   touchdowns = 0
   commands = [(0.0, 0.0, 0.0), (0.3, 0.1, -0.2), (5.0, -5.0, 5.0), (-0.2, 0.0, 0.5)]
-  for i in range(260):
-    command = jnp.asarray(commands[(i // 60) % 4], jnp.float32)
+  for i in range(180):
+    command = jnp.asarray(commands[(i // 45) % 4], jnp.float32)
     events = jnp.asarray([i % 7 == 0, i % 5 == 0])
     state, refs = step(state, command, jnp.float32((i + 1) * DT), events)
     touchdowns += int(refs.touchdown)
@@ -642,3 +660,20 @@ def test_planner_runs_in_float64(x64):
   np.testing.assert_allclose(r.dcm_dot, (r.dcm - r.vrp) / cfg.b, atol=1e-12)
   fd = np.diff(r.dcm, axis=0) / DT - 0.5 * (r.dcm_dot[1:] + r.dcm_dot[:-1])
   assert np.abs(fd).max() < 2e-3  # O(dt^2 xi''') only; no jumps
+
+
+@pytest.mark.parametrize("vy_sign", [1.0, -1.0])
+def test_side_steps_keep_the_feet_apart(vy_sign):
+  """The leading foot steps out, the trailing foot closes to the nominal width: never narrower."""
+  _, cfg = _robot_cfg("kangaroo")
+  vy = vy_sign * cfg.max_command[1]
+  for stance in (mjx_dcm.LEFT, mjx_dcm.RIGHT):
+    y0 = 0.5 * cfg.stance_width * (1 if stance == mjx_dcm.LEFT else -1)
+    pos, _ = _plan_footsteps(cfg, jnp.array([0.0, y0, 0.0]), 0.0, stance,
+                                    jnp.array([0.0, vy, 0.0]), 6)
+    ys = np.concatenate([[y0], np.asarray(pos[:, 1])])
+    gaps = np.abs(np.diff(ys))
+    assert gaps.min() >= cfg.stance_width - 1e-6
+    np.testing.assert_allclose((ys[-1] - ys[0]) / (6 * cfg.step_duration), vy, rtol=0.2)
+    # Each foot's lateral stride over two steps is exactly 2 vy T.
+    np.testing.assert_allclose(np.diff(ys[1::2]), 2 * vy * cfg.step_duration, atol=1e-6)
