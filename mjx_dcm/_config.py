@@ -162,7 +162,15 @@ class PlannerConfig:
     return cls(**fields)
 
   def replace(self, **changes) -> "PlannerConfig":
-    """A copy with some fields changed (validated again)."""
+    """A copy with some fields changed (validated again).
+
+    `start_double_support_duration` and `blend_duration` that were derived from the step
+    duration (left at `None`) follow a change of the support durations.
+    """
+    if {"single_support_duration", "double_support_duration"} & set(changes):
+      for name in ("start_double_support_duration", "blend_duration"):
+        if name not in changes and getattr(self, name) == self.step_duration:
+          changes[name] = None
     return dataclasses.replace(self, **changes)
 
   def to_dict(self) -> dict[str, Any]:

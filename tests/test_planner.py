@@ -98,6 +98,9 @@ def test_config_from_robot(name):
   assert cfg.n_preview_steps >= 4
   assert mjx_dcm.PlannerConfig.from_dict(__import__("json").loads(cfg.to_json())) == cfg
   hash(cfg)  # usable as a static jit argument
+  slow = cfg.replace(single_support_duration=1.0)
+  assert slow.start_double_support_duration == pytest.approx(slow.step_duration)
+  assert slow.blend_duration == pytest.approx(slow.step_duration)
 
 
 @pytest.mark.parametrize("override, match", [
