@@ -4,7 +4,7 @@ Both get the same env, step budget, seeds and PPO hyperparameters, and both fina
 scored by one evaluator (deterministic actions, `--eval-envs` episodes of up to
 `--episode-length` steps on the raw Brax env). Prints a table of final returns.
 
-  python benchmarks/peer_brax.py                                   # CPU, minutes
+  python benchmarks/peer_brax.py                   # CPU: inverted_double_pendulum, 100k steps
   python benchmarks/peer_brax.py --env ant --num-timesteps 20000000 --num-envs 2048 \
       --unroll-length 10 --num-minibatches 32 --seeds 0 1 2       # GPU
 
@@ -114,7 +114,7 @@ def run_brax(args, seed: int):
 
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  p.add_argument("--env", default="inverted_pendulum")
+  p.add_argument("--env", default="inverted_double_pendulum")
   p.add_argument("--backend", default="mjx")
   p.add_argument("--num-timesteps", type=int, default=100_000)
   p.add_argument("--num-envs", type=int, default=128)

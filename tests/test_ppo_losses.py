@@ -137,7 +137,8 @@ def test_compute_loss_combines_terms_per_eq9():
   rollout = losses.Rollout(tr, networks_lib.init_carry(net_cfg, (2,)), boot)
   cfg = ppo_lib.make_config("bor", normalize_advantage=False, entropy_cost=0.01,
                             value_cost=0.5, discounting=0.9, gae_lambda=0.8)
-  loss, m = losses.compute_loss(params, norm, rollout, nets, cfg)
+  loss_fn = lambda c: jax.jit(lambda p: losses.compute_loss(p, norm, rollout, nets, c))
+  loss, m = loss_fn(cfg)(params)
 
   mean, log_std = losses.replay_policy(nets, params["policy"], tr.obs["state"],
                                        tr.episode_start, rollout.initial_carry)
@@ -161,10 +162,10 @@ def test_compute_loss_combines_terms_per_eq9():
 
   # il: w_rl = 0 leaves only the supervised term; resrl: w_sup = 0 only the RL term.
   il = dataclasses.replace(cfg, w_rl=0.0)
-  assert float(losses.compute_loss(params, norm, rollout, nets, il)[0]) == pytest.approx(
+  assert float(loss_fn(il)(params)[0]) == pytest.approx(
       10.0 * l_sup, rel=1e-4)
   rl = dataclasses.replace(cfg, w_sup=0.0)
-  assert float(losses.compute_loss(params, norm, rollout, nets, rl)[0]) == pytest.approx(
+  assert float(loss_fn(rl)(params)[0]) == pytest.approx(
       l_rl, rel=1e-4, abs=1e-5)
 
 

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from train import losses
 from train import networks as networks_lib
@@ -41,14 +42,16 @@ class ClockEnv:
                          metrics={"clock": t}, info=dict(state.info, rng=rng))
 
 
-def test_wrappers_truncation_and_auto_reset():
-  env = wrappers.wrap_for_training(ClockEnv(), episode_length=4, full_reset=True)
+@pytest.mark.parametrize("full_reset", [True, False])
+def test_wrappers_truncation_and_auto_reset(full_reset):
+  env = wrappers.wrap_for_training(ClockEnv(), episode_length=4, full_reset=full_reset)
   B = 8
   state = env.reset(jax.random.split(jax.random.PRNGKey(0), B))
   step = jax.jit(env.step)
   t_prev = np.asarray(state.obs["state"][:, 0])
   len_prev = np.asarray(state.obs["state"][:, 1])
   n_term = n_trunc = 0
+  lengths = [{l} for l in len_prev.tolist()]
   for _ in range(30):
     state = step(state, jnp.zeros((B, 1)))
     done = np.asarray(state.done)
@@ -70,7 +73,12 @@ def test_wrappers_truncation_and_auto_reset():
     n_term += int(np.sum(done * (1 - trunc)))
     n_trunc += int(np.sum(trunc))
     t_prev, len_prev = obs[:, 0], obs[:, 1]
+    for b in range(B):
+      lengths[b].add(float(len_prev[b]))
   assert n_term > 5 and n_trunc > 5
+  # A full reset draws a new episode (new L); otherwise an env replays its first episode.
+  distinct = max(len(x) for x in lengths)
+  assert distinct > 1 if full_reset else distinct == 1
 
 
 def _tiny_ppo(**overrides):
@@ -160,3 +168,18 @@ def test_minibatches_shuffle_envs_not_time():
         for leaf in jax.tree.leaves(mb.initial_carry):
           np.testing.assert_array_equal(np.asarray(leaf[m, j]), float(b))
   assert len(seen) == 3  # different keys, different env orders
+
+
+def test_first_gradient_step_sees_ratio_one():
+  """End to end: with one epoch of one minibatch the loss replays the exact behaviour policy
+  (same params, same normalizer, same carries), so the PPO ratio is 1 everywhere."""
+  ppo, cfg = _tiny_ppo(num_minibatches=1, num_updates_per_batch=1)
+  ts = ppo.init(jax.random.PRNGKey(0))
+  ts = ts.replace(params={**ts.params,
+                          "policy": jax.tree.map(lambda x: 3.0 * x, ts.params["policy"])})
+  rs = ppo.reset(jax.random.PRNGKey(1))
+  for _ in range(3):  # later updates have non-trivial normalizer statistics and carries
+    ts, rs, metrics = ppo.training_step(ts, rs)
+    assert abs(float(metrics["policy/approx_kl"])) < 1e-5
+    assert float(metrics["policy/clip_fraction"]) == 0.0
+  assert float(ts.normalizer["state"].count) == 3 * cfg.num_envs * cfg.unroll_length

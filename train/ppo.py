@@ -3,10 +3,10 @@
 One update:
   1. Roll the LSTM actor through B envs for `unroll_length` = T steps (`lax.scan`), storing each
      sequence's initial carry; the carry is zeroed exactly where an episode starts.
-  2. Update the observation normalizer.
-  3. `num_updates_per_batch` epochs (`lax.scan`), each shuffling the B sequences over envs (never
+  2. `num_updates_per_batch` epochs (`lax.scan`), each shuffling the B sequences over envs (never
      across time) into `num_minibatches` minibatches (`lax.scan`), each a gradient step on
      L_total = w_rl L_rl + w_sup L_sup (eq. 9) with truncated BPTT over the T steps.
+  3. Merge the rollout's observations into the running normalizer.
 
 Methods (`METHODS`): `bor` residual with w_sup = 10 (the paper's), `or` direct torque with
 w_sup = 10, `resrl` residual with w_sup = 0 (the env keeps its R_tau reward), `il` w_rl = 0.
@@ -356,13 +356,15 @@ def make_ppo(env, cfg: PPOConfig) -> PPO:
   def training_step(ts: TrainingState, rs: RolloutState):
     rng, k_unroll, k_sgd = jax.random.split(ts.rng, 3)
     rollout, rs, stats = unroll(ts.params["policy"], ts.normalizer, rs, k_unroll)
+    # The loss normalizes with the statistics the rollout used, so the first epoch's ratio is
+    # exactly 1; the new observations enter the statistics afterwards.
+    (params, opt_state, _), metrics = jax.lax.scan(
+        lambda c, k: epoch(c, k, rollout), (ts.params, ts.opt_state, ts.normalizer),
+        jax.random.split(k_sgd, cfg.num_updates_per_batch))
     normalizer = ts.normalizer
     if cfg.normalize_observations:
       normalizer = {k: networks_lib.update_statistics(normalizer[k], rollout.transitions.obs[k])
                     for k in obs_keys}
-    (params, opt_state, _), metrics = jax.lax.scan(
-        lambda c, k: epoch(c, k, rollout), (ts.params, ts.opt_state, normalizer),
-        jax.random.split(k_sgd, cfg.num_updates_per_batch))
     metrics = jax.tree.map(jnp.mean, metrics)
     metrics.update({f"episode/{k}": v for k, v in stats.items()})
     metrics["rollout/reward"] = jnp.mean(rollout.transitions.reward)
