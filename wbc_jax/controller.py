@@ -46,14 +46,15 @@ class WBCConfig:
   actuated_qpos: tuple  # (nu,) qpos addresses of the actuated joints
   torque_limits: tuple  # (nu,) Nm
   n_contacts_per_foot: int
-  k_xi: float = 3.0  # K_ξ (1/s), DCM error decays as exp(−K_ξ t)
+  line_foot: bool = False  # the foot touches along its x axis and may roll freely about it
+  k_xi: float = 5.0  # K_ξ (1/s), DCM error decays as exp(−K_ξ t)
   foot_omega: float = 40.0
   foot_rot_omega: float = 30.0
   stance_damping: float = 20.0  # 1/s, on the stance foot's velocity
   torso_omega: float = 25.0
   posture_omega: float = 8.0
   zeta: float = 1.0
-  w_com: float = 1.0
+  w_com: float = 10.0
   w_swing: float = 1.0
   w_swing_rot: float = 0.3
   w_stance: float = 30.0
@@ -82,6 +83,7 @@ class WBCConfig:
         actuated_qpos=tuple(qadr),
         torque_limits=tuple(float(t) for t in robot.torque_limits),
         n_contacts_per_foot=int(robot.n_contacts_per_foot),
+        line_foot=robot.foot_type == "line",
         mu=float(m.pair_friction[0, 0]) if m.npair else 1.0,
     )
     kw.update(overrides)
@@ -186,11 +188,17 @@ def build_qp(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
     al_swing = kp(cfg.foot_rot_omega) * e_rot + kd(cfg.foot_rot_omega) * (w_ref - w)
     a_lin = s * (-cfg.stance_damping * v) + (1.0 - s) * a_swing
     a_ang = s * (-cfg.stance_damping * w) + (1.0 - s) * al_swing
-    target = jnp.concatenate([a_lin, a_ang]) - dyn.Jdot_qdot_foot[f]
+    # Angular rows in the foot frame, so a line foot can leave its roll (about x) free.
+    R = dyn.foot_rot[f]
+    J6 = jnp.concatenate([dyn.J_foot[f, :3], R.T @ dyn.J_foot[f, 3:]], axis=0)
+    target = jnp.concatenate([a_lin - dyn.Jdot_qdot_foot[f, :3],
+                              R.T @ (a_ang - dyn.Jdot_qdot_foot[f, 3:])])
+    w_rot = s * cfg.w_stance + (1.0 - s) * cfg.w_swing_rot
+    roll_w = 0.0 if cfg.line_foot else 1.0
     wt = jnp.concatenate([
         jnp.full((3,), s * cfg.w_stance + (1.0 - s) * cfg.w_swing, dtype),
-        jnp.full((3,), s * cfg.w_stance + (1.0 - s) * cfg.w_swing_rot, dtype)])
-    objectives.append(qplib.least_squares(rows(dyn.J_foot[f]), target, wt))
+        jnp.array([roll_w, 1.0, 1.0], dtype) * w_rot])
+    objectives.append(qplib.least_squares(rows(J6), target, wt))
 
   # Torso upright, facing the feet's mean yaw.
   yaw = jnp.arctan2(jnp.sum(jnp.sin(ref.foot_yaw)), jnp.sum(jnp.cos(ref.foot_yaw)))

@@ -106,7 +106,7 @@ class Log(NamedTuple):
   foot_error: np.ndarray  # (T, 2)
   base_pos: np.ndarray  # (T, 3)
   base_yaw: np.ndarray
-  command: np.ndarray  # (T, 3), clipped
+  command: np.ndarray  # (T, 3), the clipped command in effect (the planner's last replan)
   fallback: np.ndarray
   saturation: np.ndarray
 
@@ -139,7 +139,7 @@ def run_mujoco(robot, ctl: WalkingController, schedule, seconds, frames=None, fp
     ps, tau, diag, refs = step(ps, dyn, jnp.asarray(cmd, jnp.float32), t)
     d.ctrl[:] = np.asarray(tau)
     rows.append((t, float(diag.dcm_error), np.asarray(diag.foot_error), d.qpos[:3].copy(),
-                 _yaw_of_quat(d.qpos[3:7]), np.asarray(refs.command), bool(diag.fallback),
+                 _yaw_of_quat(d.qpos[3:7]), np.asarray(ps.command), bool(diag.fallback),
                  float(diag.saturation)))
     for _ in range(SUBSTEPS):
       mujoco.mj_step(m, d)
@@ -168,7 +168,7 @@ def run_mjx(robot, ctl: WalkingController, schedule, seconds, frames=None, fps=3
     ps, tau, diag, refs = ctl.step(ps, dyn, cmd, t)
     d = d.replace(ctrl=tau)
     d = jax.lax.fori_loop(0, SUBSTEPS, lambda _, d: mjx.step(mx, d), d)
-    out = (t, diag.dcm_error, diag.foot_error, d.qpos, refs.command, diag.fallback,
+    out = (t, diag.dcm_error, diag.foot_error, d.qpos, ps.command, diag.fallback,
            diag.saturation)
     return (d, ps), out
 

@@ -1,0 +1,195 @@
+"""Whole-body QP: accuracy on states sampled from walking, batched throughput, single-solve latency.
+
+    python benchmarks/wbc.py --robots kangaroo,h1_2,bruce --batches 1024,4096,16384 \
+        --states 1000 [--iterations 20] [--out table.md]
+
+For each robot it
+  1. walks 10 s in C MuJoCo with the controller and samples `--states` control ticks
+     (dynamics + references),
+  2. solves each sampled QP in float32 (the production path) and in float64, and reports the
+     torque error |τ32 − τ64|∞ / |τ64|∞ (max, p99, mean), with PIQP in float64 on a subset,
+  3. times `jit(vmap(control))` at each batch size (states tiled to the batch), steady state only
+     (compile time reported apart), as QPs per second,
+  4. times one solve at batch 1 (the CPU latency), next to PIQP on the same QP.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+import robots
+from wbc_jax import controller as C
+from wbc_jax import dynamics as D
+from wbc_jax import walk as W
+
+
+def sample_states(robot_name: str, n: int, seconds: float = 10.0, seed: int = 0):
+  """(dyn_batch, ref_batch) of n control ticks of a walk (numpy float64, leading axis n)."""
+  robot = robots.load(robot_name)
+  ctl = W.WalkingController.for_robot(robot)
+  m = robot.mj_model
+  d = mujoco.MjData(m)
+  mujoco.mj_resetDataKeyframe(m, d, 0)
+  step = jax.jit(ctl.step)
+  D.forward_mujoco(m, d)
+  ps = jax.jit(ctl.init)(D.from_mujoco(m, d, ctl.spec))
+  schedule = W.parse_commands("0.2,0,0;3:0.1,0.05,0.2;6:0,0,0;8:0.2,-0.05,-0.2")
+  dyns, refs = [], []
+  n_ctrl = int(seconds / (W.SIM_DT * W.SUBSTEPS))
+  for k in range(n_ctrl):
+    t = k * W.SIM_DT * W.SUBSTEPS
+    D.forward_mujoco(m, d)
+    dyn = D.from_mujoco(m, d, ctl.spec)
+    ps, tau, _, r = step(ps, dyn, jnp.asarray(W.command_at(schedule, t), jnp.float32), t)
+    dyns.append(dyn)
+    refs.append(jax.tree.map(np.asarray, W.task_references(r)))
+    d.ctrl[:] = np.asarray(tau)
+    for _ in range(W.SUBSTEPS):
+      mujoco.mj_step(m, d)
+    if W.fell(robot, d.qpos):
+      break
+  rng = np.random.default_rng(seed)
+  idx = rng.choice(len(dyns), size=n, replace=len(dyns) < n)
+  stack = lambda xs: jax.tree.map(lambda *a: np.stack(a), *[xs[i] for i in idx])
+  return robot, ctl.wbc_cfg, stack(dyns), stack(refs)
+
+
+def _cast(tree, dtype):
+  return jax.tree.map(lambda x: jnp.asarray(x, dtype), tree)
+
+
+def accuracy(cfg, dyn, ref, piqp_subset=50):
+  ctl = jax.jit(jax.vmap(lambda d, r: C.control(d, r, cfg)))
+  tau32, diag32 = ctl(_cast(dyn, jnp.float32), _cast(ref, jnp.float32))
+  with jax.enable_x64(True):
+    cfg64 = cfg
+    tau64, diag64 = jax.jit(jax.vmap(lambda d, r: C.control(d, r, cfg64)))(
+        _cast(dyn, jnp.float64), _cast(ref, jnp.float64))
+    tau64 = np.asarray(tau64)
+    build = jax.jit(lambda d, r: C.build_qp(d, r, cfg64)[0])
+    piqp_err = []
+    try:
+      import piqp
+      for i in range(min(piqp_subset, tau64.shape[0])):
+        di = jax.tree.map(lambda a: jnp.asarray(a[i], jnp.float64), dyn)
+        ri = jax.tree.map(lambda a: jnp.asarray(a[i], jnp.float64), ref)
+        x = _piqp(build(di, ri))
+        t_p = np.asarray(C.torques_from_solution(di, cfg64, jnp.asarray(x)))
+        if not bool(diag64.fallback[i]):
+          piqp_err.append(np.abs(t_p - tau64[i]).max() / max(np.abs(tau64[i]).max(), 1e-9))
+    except ImportError:
+      pass
+  tau32 = np.asarray(tau32)
+  ok = ~np.asarray(diag64.fallback) & ~np.asarray(diag32.fallback)
+  rel = np.abs(tau32 - tau64).max(axis=1) / np.maximum(np.abs(tau64).max(axis=1), 1e-9)
+  rel = rel[ok]
+  return dict(n=int(ok.sum()), fallback32=int(np.asarray(diag32.fallback).sum()),
+              max=float(rel.max()), p99=float(np.percentile(rel, 99)), mean=float(rel.mean()),
+              piqp_vs_qpax64_max=float(max(piqp_err)) if piqp_err else float("nan"))
+
+
+def _piqp(problem):
+  import piqp
+  s = piqp.DenseSolver()
+  s.settings.eps_abs = 1e-9
+  s.settings.eps_rel = 1e-9
+  a = [np.asarray(x, np.float64) for x in problem]
+  s.setup(np.asfortranarray(a[0]), a[1], np.asfortranarray(a[2]), a[3], np.asfortranarray(a[4]),
+          None, a[5])
+  s.solve()
+  return np.asarray(s.result.x)
+
+
+def piqp_latency(cfg, dyn, ref, n=200):
+  """Mean PIQP setup+solve time (s) on n sampled QPs (float64), as the paper runs it."""
+  import piqp
+  with jax.enable_x64(True):
+    build = jax.jit(lambda d, r: C.build_qp(d, r, cfg)[0])
+    problems = [jax.tree.map(np.asarray, build(jax.tree.map(lambda a: jnp.asarray(a[i]), dyn),
+                                                jax.tree.map(lambda a: jnp.asarray(a[i]), ref)))
+                for i in range(n)]
+  t0 = time.perf_counter()
+  for p in problems:
+    s = piqp.DenseSolver()
+    a = [np.asarray(x, np.float64) for x in p]
+    s.setup(np.asfortranarray(a[0]), a[1], np.asfortranarray(a[2]), a[3], np.asfortranarray(a[4]),
+            None, a[5])
+    s.solve()
+  return (time.perf_counter() - t0) / n
+
+
+def throughput(cfg, dyn, ref, batch: int, repeats: int = 10):
+  n = jax.tree.leaves(dyn)[0].shape[0]
+  idx = np.arange(batch) % n
+  d = _cast(jax.tree.map(lambda a: a[idx], dyn), jnp.float32)
+  r = _cast(jax.tree.map(lambda a: a[idx], ref), jnp.float32)
+  if batch == 1:
+    d = jax.tree.map(lambda a: a[0], d)
+    r = jax.tree.map(lambda a: a[0], r)
+    f = jax.jit(lambda d, r: C.control(d, r, cfg)[0])
+  else:
+    f = jax.jit(jax.vmap(lambda d, r: C.control(d, r, cfg)[0]))
+  t0 = time.perf_counter()
+  jax.block_until_ready(f(d, r))
+  compile_s = time.perf_counter() - t0
+  t0 = time.perf_counter()
+  for _ in range(repeats):
+    out = f(d, r)
+  jax.block_until_ready(out)
+  dt = (time.perf_counter() - t0) / repeats
+  return compile_s, dt, batch / dt
+
+
+def main():
+  ap = argparse.ArgumentParser()
+  ap.add_argument("--robots", default="kangaroo,h1_2,bruce")
+  ap.add_argument("--batches", default="1,1024,4096")
+  ap.add_argument("--states", type=int, default=1000)
+  ap.add_argument("--iterations", type=int, default=None, help="override the qpax budget")
+  ap.add_argument("--repeats", type=int, default=10)
+  ap.add_argument("--no-piqp", action="store_true")
+  ap.add_argument("--out")
+  args = ap.parse_args()
+  dev = jax.devices()[0]
+  lines = [f"Device: {dev.device_kind} ({dev.platform}); jax {jax.__version__}", "",
+           "| robot | n vars | iters | batch | compile s | step ms | QPs/s |",
+           "|---|---|---|---|---|---|---|"]
+  acc_lines = ["| robot | states | f32 fallbacks | max rel err | p99 | mean | PIQP vs qpax f64 |",
+               "|---|---|---|---|---|---|---|"]
+  lat_lines = ["| robot | qpax f32 batch-1 ms | PIQP ms (setup+solve) |", "|---|---|---|"]
+  for name in args.robots.split(","):
+    robot, cfg, dyn, ref = sample_states(name, args.states)
+    if args.iterations:
+      cfg = C.WBCConfig.for_robot(robot, iterations=args.iterations)
+    nvars = robot.nv + 3 * robot.contact_site_ids.size
+    a = accuracy(cfg, dyn, ref, piqp_subset=0 if args.no_piqp else 50)
+    acc_lines.append(f"| {name} | {a['n']} | {a['fallback32']} | {a['max']:.2e} | {a['p99']:.2e} | "
+                     f"{a['mean']:.2e} | {a['piqp_vs_qpax64_max']:.2e} |")
+    print(acc_lines[-1], flush=True)
+    for b in [int(x) for x in args.batches.split(",")]:
+      c, dt, qps = throughput(cfg, dyn, ref, b, args.repeats)
+      lines.append(f"| {name} | {nvars} | {cfg.iterations} | {b} | {c:.1f} | {1e3 * dt:.3f} | "
+                   f"{qps:,.0f} |")
+      print(lines[-1], flush=True)
+      if b == 1:
+        lat = 1e3 * dt
+    if not args.no_piqp:
+      lat_lines.append(f"| {name} | {lat:.3f} | {1e3 * piqp_latency(cfg, dyn, ref):.3f} |"
+                       if 1 in [int(x) for x in args.batches.split(",")] else
+                       f"| {name} | - | {1e3 * piqp_latency(cfg, dyn, ref):.3f} |")
+  text = "\n".join(lines + ["", "Torque error of float32 against float64 (states from walking):", ""]
+                   + acc_lines + ["", "Single-solve latency:", ""] + lat_lines)
+  print(text)
+  if args.out:
+    with open(args.out, "w") as f:
+      f.write(text + "\n")
+
+
+if __name__ == "__main__":
+  main()
