@@ -1,0 +1,117 @@
+"""Throughput of the training env (Algorithm 1) against bare MJX physics, with its time split.
+
+    python benchmarks/env.py --robots h1_2 --batches 1024,4096,16384 [--out table.md]
+
+For each robot and batch size it times, steady state (compile reported apart):
+  * the full env step (`jax.vmap(env.step)`), in control steps per second;
+  * bare MJX physics of the same model and batch: 5 `mjx.step`s (one control period);
+  * the split: physics (5 substeps), planner step, base WBC (forward + dynamics + QP on the nominal
+    model), oracle WBC (the same on the randomized model);
+  * peak device memory per env (where the backend reports it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+import mjx_dcm
+from train import env as env_lib
+from train import randomize as R
+
+
+def _time(f, *args, repeats=5):
+  t0 = time.perf_counter()
+  out = f(*args)
+  jax.block_until_ready(out)
+  compile_s = time.perf_counter() - t0
+  t0 = time.perf_counter()
+  for _ in range(repeats):
+    out = f(*args)
+  jax.block_until_ready(out)
+  return compile_s, (time.perf_counter() - t0) / repeats, out
+
+
+def bench(robot: str, batch: int, repeats: int):
+  env = env_lib.BipedEnv(robot, beta=1.0)
+  keys = jax.random.split(jax.random.PRNGKey(0), batch)
+  reset = jax.jit(jax.vmap(env.reset))
+  state = jax.block_until_ready(reset(keys))
+  dev = jax.devices()[0]
+  stats0 = dev.memory_stats() or {}
+  step = jax.jit(jax.vmap(env.step))
+  actions = jnp.zeros((batch, env.action_size))
+  c_env, t_env, state = _time(step, state, actions, repeats=repeats)
+  stats = dev.memory_stats() or {}
+  peak = stats.get("peak_bytes_in_use", 0)
+
+  models = jax.vmap(env.true_model)(state.info["model_params"])
+  in_axes = jax.tree.map(lambda x: 0, models)
+  # The model fields that are not randomized are shared: batch axis only where the array is.
+  in_axes = jax.tree.map(lambda m, n: 0 if getattr(m, "ndim", 0) > getattr(n, "ndim", 0) else None,
+                         models, env.mjx_model)
+
+  def physics(model, d):
+    return jax.lax.fori_loop(0, env_lib.SUBSTEPS, lambda _, d: mjx.step(model, d), d)
+
+  phys_rand = jax.jit(jax.vmap(physics, in_axes=(in_axes, 0)))
+  c_phys, t_phys, _ = _time(phys_rand, models, state.data, repeats=repeats)
+  bare = jax.jit(jax.vmap(lambda d: physics(env.mjx_model, d)))
+  c_bare, t_bare, _ = _time(bare, state.data, repeats=repeats)
+
+  pcfg = env.walker.planner_cfg
+  plan = jax.jit(jax.vmap(lambda p, c, t: mjx_dcm.step(pcfg, p, c, t)))
+  times = state.info["time"] + env.dt
+  c_plan, t_plan, (_, refs) = _time(plan, state.info["planner"], state.info["command"], times,
+                                    repeats=repeats)
+
+  def wbc(model, d, refs):
+    dyn = env._dynamics(model, d, d.qpos, d.qvel)
+    return env._controller(dyn, refs, None)[0]
+
+  base = jax.jit(jax.vmap(lambda d, r: wbc(env.mjx_model, d, r)))
+  c_base, t_base, _ = _time(base, state.data, refs, repeats=repeats)
+  oracle = jax.jit(jax.vmap(wbc, in_axes=(in_axes, 0, 0)))
+  c_orc, t_orc, _ = _time(oracle, models, state.data, refs, repeats=repeats)
+  return dict(robot=robot, batch=batch, env_sps=batch / t_env, env_ms=1e3 * t_env,
+              env_compile=c_env, bare_sps=batch / t_bare, bare_ms=1e3 * t_bare,
+              phys_ms=1e3 * t_phys, plan_ms=1e3 * t_plan, base_ms=1e3 * t_base,
+              oracle_ms=1e3 * t_orc, ratio=t_bare / t_env,
+              mem_per_env_kb=(peak / batch / 1024) if peak else float("nan"),
+              finite=bool(jnp.all(jnp.isfinite(state.obs["state"]))))
+
+
+def main():
+  ap = argparse.ArgumentParser()
+  ap.add_argument("--robots", default="h1_2")
+  ap.add_argument("--batches", default="64,256")
+  ap.add_argument("--repeats", type=int, default=5)
+  ap.add_argument("--out")
+  args = ap.parse_args()
+  dev = jax.devices()[0]
+  lines = [f"Device: {dev.device_kind} ({dev.platform}); jax {jax.__version__}", "",
+           "| robot | envs | env ctrl steps/s | env step ms | bare physics steps/s (5 substeps) | "
+           "env / bare | physics ms (randomized) | planner ms | base WBC ms | oracle WBC ms | "
+           "peak mem / env KiB | env compile s |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+  for robot in args.robots.split(","):
+    for b in [int(x) for x in args.batches.split(",")]:
+      r = bench(robot, b, args.repeats)
+      lines.append(f"| {robot} | {b} | {r['env_sps']:,.0f} | {r['env_ms']:.2f} | "
+                   f"{r['bare_sps']:,.0f} | {100 * r['ratio']:.0f}% | {r['phys_ms']:.2f} | "
+                   f"{r['plan_ms']:.2f} | {r['base_ms']:.2f} | {r['oracle_ms']:.2f} | "
+                   f"{r['mem_per_env_kb']:.0f} | {r['env_compile']:.0f} |")
+      print(lines[-1], flush=True)
+  text = "\n".join(lines)
+  print(text)
+  if args.out:
+    with open(args.out, "w") as f:
+      f.write(text + "\n")
+
+
+if __name__ == "__main__":
+  main()
