@@ -165,6 +165,7 @@ def dcm_control(ref, xi: jax.Array, com: jax.Array, cfg, mass=None):
     F_com: (..., 3) commanded net CoM force (N).
   """
   b = cfg.b
+  xi, com = jnp.asarray(xi), jnp.asarray(com)
   k_xi = jnp.asarray(cfg.k_xi, jnp.result_type(xi.dtype, float))
   v_cmd = ref.vrp + (1.0 + b * k_xi) * (xi - ref.dcm)
   m = cfg.mass if mass is None else jnp.asarray(mass)[..., None]
