@@ -98,7 +98,10 @@ def main(argv: Optional[List[str]] = None) -> int:
   with open(os.path.join(args.out, "config.json"), "w") as f:
     json.dump(config_dict, f, indent=2)
 
-  env = envs.make(cfg.robot, residual=cfg.residual, **cfg.env_kwargs)
+  try:
+    env = envs.make(cfg.robot, residual=cfg.residual, **cfg.env_kwargs)
+  except KeyError as e:
+    raise SystemExit(f"error: {e.args[0]}") from None
   ppo = ppo_lib.make_ppo(env, cfg)
   initial_state = None
   metrics_path = os.path.join(args.out, "metrics.jsonl")
