@@ -93,6 +93,12 @@ def reward_terms(cfg: RewardConfig, e_dcm, e_foot, e_rot, tau, tau_star, tau_pre
   return terms
 
 
+def termination(cfg: EnvConfig, e_dcm, base_height, finite, fall_height):
+  """1.0 when ‖e_ξ‖ > `cfg.dcm_termination` (the paper's rule), on a fall, or a non-finite state."""
+  bad = (~finite) | (base_height < fall_height) | (jnp.linalg.norm(e_dcm) > cfg.dcm_termination)
+  return jnp.where(jnp.isfinite(jnp.linalg.norm(e_dcm)), bad, True).astype(jnp.float32)
+
+
 class BipedEnv:
   """Algorithm 1 on MJX, with base and oracle torques on device.
 
@@ -332,11 +338,10 @@ class BipedEnv:
     e_dcm_b, e_foot_b, _ = self._errors(dyn_base, refs)
     e_dcm, e_foot, e_rot = self._errors(dyn_true, refs)
     finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
-    fallen = data.qpos[2] < self._fall_z
-    terminated = (~finite) | fallen | (jnp.linalg.norm(e_dcm) > self.config.dcm_termination)
-    terminated = terminated.astype(jnp.float32)
-    # A non-finite state must not leak: keep the last finite data (the episode ends here).
-    data = jax.tree.map(lambda new, old: jnp.where(finite, new, old), data, state.data)
+    terminated = termination(self.config, e_dcm, data.qpos[2], finite, self._fall_z)
+    # A non-finite state must not leak: the episode ends here, on a clean standing state.
+    clean = mjx.make_data(model).replace(qpos=self._home)
+    data = jax.tree.map(lambda new, ok: jnp.where(finite, new, ok), data, clean)
 
     terms = reward_terms(self.rewards, e_dcm, e_foot, e_rot, tau, info["oracle_torque"],
                          info["last_torque"], terminated)

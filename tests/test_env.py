@@ -1,0 +1,166 @@
+"""The randomized, delayed env (Algorithm 1): shapes, randomization, delay, oracle, rewards, NaN."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from mujoco import mjx
+
+import mjx_dcm
+from train import env as env_lib
+from train import randomize as R
+from wbc_jax import controller as C
+from wbc_jax import walk as W
+
+ROBOT = "bruce"  # the smallest model: fastest to compile on a CPU
+
+
+@pytest.fixture(scope="module")
+def env_beta1():
+  env = env_lib.BipedEnv(ROBOT, beta=1.0)
+  reset = jax.jit(jax.vmap(env.reset))
+  step = jax.jit(jax.vmap(env.step))
+  return env, reset, step
+
+
+@pytest.fixture(scope="module")
+def env_beta0():
+  # No noise, nominal model, and a fixed 3 ms delay so the observation instant is known.
+  env = env_lib.BipedEnv(ROBOT, beta=0.0, randomization=R.Randomization(delay_ms=(3, 3)))
+  return env, jax.jit(env.reset), jax.jit(env.step)
+
+
+def test_batch_of_4_steps_finite(env_beta1):
+  env, reset, step = env_beta1
+  s = reset(jax.random.split(jax.random.PRNGKey(0), 4))
+  assert s.obs["state"].shape == (4,) + env.observation_size["state"]
+  assert s.obs["privileged_state"].shape == (4,) + env.observation_size["privileged_state"]
+  for _ in range(3):
+    s = step(s, jnp.zeros((4, env.action_size)))
+  for x in (s.obs["state"], s.obs["privileged_state"], s.reward, s.info["base_torque"],
+            s.info["oracle_torque"]):
+    assert np.all(np.isfinite(np.asarray(x)))
+  assert np.all(np.abs(np.asarray(s.info["oracle_torque"])) <= np.asarray(env.action_scale) + 1e-4)
+  # The randomized envs differ: base torques (noisy state) and true masses.
+  masses = np.asarray(s.info["model_params"].body_mass)
+  assert np.ptp(masses[:, 1:], axis=0).max() > 0
+  assert np.ptp(np.asarray(s.info["base_torque"]), axis=0).max() > 0
+
+
+def test_randomized_fields_within_table_ranges():
+  env = env_lib.BipedEnv(ROBOT, beta=1.0)
+  nom = R.nominal_params(env.mjx_model)
+  keys = jax.random.split(jax.random.PRNGKey(1), 256)
+  p = jax.vmap(lambda k: R.sample_params(env.mjx_model, k, env.randomization))(keys)
+
+  def ratio(a, b):
+    b = np.asarray(b)
+    return np.asarray(a)[:, b > 0] / b[b > 0]
+
+  for got, nominal, (lo, hi) in [(p.body_mass, nom.body_mass, (0.8, 1.5)),
+                                 (p.dof_frictionloss, nom.dof_frictionloss, (0.5, 1.1)),
+                                 (p.dof_damping, nom.dof_damping, (0.5, 1.2)),
+                                 (p.pair_friction[:, :, 0], nom.pair_friction[:, 0], (0.5, 1.1))]:
+    r = ratio(got, nominal)
+    assert r.min() >= lo - 1e-6 and r.max() <= hi + 1e-6
+    assert r.std(axis=0).min() > 0.05  # they really differ across envs
+  # Inertia scales with the mass of its body.
+  np.testing.assert_allclose(np.asarray(p.body_inertia)[:, 1:, 0] / np.asarray(nom.body_inertia)[1:, 0],
+                             ratio(p.body_mass, nom.body_mass), rtol=1e-5)
+  alpha, delay = jax.vmap(lambda k: R.sample_step(k, env.randomization))(keys)
+  assert float(alpha.min()) >= 0.8 and float(alpha.max()) <= 1.0 and float(alpha.std()) > 0.03
+  assert set(np.unique(np.asarray(delay))) == {2, 3, 4}
+  # Playground form: a batched model with in_axes on the randomized fields only.
+  batched, in_axes = R.domain_randomize(env.mjx_model, keys[:8], env.randomization)
+  assert batched.body_mass.shape == (8,) + env.mjx_model.body_mass.shape
+  assert in_axes.body_mass == 0 and in_axes.geom_size is None
+
+
+def test_beta_zero_is_nominal_and_noise_free():
+  env = env_lib.BipedEnv(ROBOT, beta=0.0)
+  p = R.sample_params(env.mjx_model, jax.random.PRNGKey(3), env.randomization)
+  for a, b in zip(p, R.nominal_params(env.mjx_model)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  q, v = jnp.asarray(env.robot.home_qpos, jnp.float32), jnp.linspace(-1, 1, env.mj_model.nv)
+  qn, vn = R.noisy_state(jax.random.PRNGKey(4), q, v, env.randomization)
+  np.testing.assert_allclose(np.asarray(qn), np.asarray(q), atol=1e-7)
+  np.testing.assert_allclose(np.asarray(vn), np.asarray(v), atol=1e-7)
+  alpha, _ = R.sample_step(jax.random.PRNGKey(5), env.randomization)
+  assert float(alpha) == 1.0
+  with pytest.raises(ValueError, match="beta"):
+    R.Randomization(beta=-1.0)
+
+
+def test_delay_shifts_the_base_observation(env_beta0):
+  env, reset, step = env_beta0
+  s0 = reset(jax.random.PRNGKey(0))
+  s1 = step(s0, jnp.zeros((env.action_size,)))
+  # Replay the physics: the base saw the state 3 ms before the tick, i.e. after 2 substeps.
+  model = env.true_model(s0.info["model_params"])
+  d = s0.data.replace(ctrl=s0.info["alpha"] * s0.info["base_torque"])
+  qs = []
+  for _ in range(5):
+    d = mjx.step(model, d)
+    qs.append(np.asarray(d.qpos)[np.asarray(env.walker.wbc_cfg.actuated_qpos)])
+  seen = np.asarray(s1.obs["state"])[:env.action_size]
+  np.testing.assert_allclose(seen, qs[1], atol=1e-5)
+  assert np.abs(qs[1] - qs[4]).max() > 1e-4  # the delay matters: the tick state differs
+  np.testing.assert_allclose(np.asarray(s1.data.qpos)[np.asarray(env.walker.wbc_cfg.actuated_qpos)],
+                             qs[4], atol=1e-5)
+
+
+def test_oracle_torque_times_alpha_is_true_model_controller():
+  env = env_lib.BipedEnv(ROBOT, beta=1.0)
+  s0 = jax.jit(env.reset)(jax.random.PRNGKey(7))
+  s1 = jax.jit(env.step)(s0, jnp.zeros((env.action_size,)))
+  model = env.true_model(s1.info["model_params"])
+  dyn = env._dynamics(model, s1.data, s1.data.qpos, s1.data.qvel)
+  touching = jnp.any(dyn.contact_pos[..., 2] < W.CONTACT_HEIGHT, axis=-1)
+  _, refs = mjx_dcm.step(env.walker.planner_cfg, s0.info["planner"], s1.info["command"],
+                         s1.info["time"], touching)
+  tau, _ = C.control(dyn, W.task_references(refs), env.walker.wbc_cfg,
+                     s1.info["model_params"].pair_friction[:, 0])
+  lim = np.asarray(env.action_scale)
+  expect = np.clip(np.asarray(tau) / float(s1.info["alpha"]), -lim, lim)
+  np.testing.assert_allclose(np.asarray(s1.info["oracle_torque"]), expect, rtol=1e-4, atol=1e-3)
+  assert float(s1.info["alpha"]) < 1.0  # β = 1: the efficiency is really compensated
+
+
+def test_reward_terms_match_table_iii():
+  cfg = env_lib.RewardConfig()
+  e_dcm, e_foot, e_rot = jnp.array([0.03, 0.04, 0.0]), jnp.ones((2, 3)) * 0.01, jnp.array([0.1, 0, 0])
+  tau, tau_star, tau_prev = jnp.array([10.0, 0.0]), jnp.array([7.0, 4.0]), jnp.array([10.0, 2.0])
+  t = env_lib.reward_terms(cfg, e_dcm, e_foot, e_rot, tau, tau_star, tau_prev, 1.0)
+  assert float(t["dcm"]) == pytest.approx(20 * np.exp(-10 * 0.05), rel=1e-6)
+  assert float(t["foot"]) == pytest.approx(5 * np.exp(-10 * np.sqrt(6) * 0.01), rel=1e-6)
+  assert float(t["torso_rot"]) == pytest.approx(1 * np.exp(-10 * 0.1), rel=1e-6)
+  assert float(t["torque"]) == pytest.approx(5 * np.exp(-0.01 * 5.0), rel=1e-6)
+  assert float(t["smooth"]) == pytest.approx(0.01 * np.exp(-0.01 * 2.0), rel=1e-6)
+  assert float(t["termination"]) == -20.0
+  no_tau = env_lib.reward_terms(dataclasses.replace(cfg, use_torque_reward=False), e_dcm, e_foot,
+                                e_rot, tau, tau_star, tau_prev, 0.0)
+  assert float(no_tau["torque"]) == 0.0 and float(no_tau["termination"]) == 0.0
+
+
+def test_termination_at_20cm_dcm_error():
+  cfg = env_lib.EnvConfig()
+  f = lambda e, z=1.0, ok=True: float(env_lib.termination(cfg, jnp.array([e, 0.0, 0.0]), z,
+                                                          jnp.array(ok), 0.5))
+  assert f(0.19) == 0.0 and f(0.21) == 1.0
+  assert f(0.0, z=0.4) == 1.0  # fell
+  assert f(0.0, ok=False) == 1.0 and f(np.nan) == 1.0
+
+
+def test_nan_state_ends_episode_without_spreading(env_beta0):
+  env, reset, step = env_beta0
+  s0 = reset(jax.random.PRNGKey(0))
+  bad = s0.replace(data=s0.data.replace(qvel=jnp.full_like(s0.data.qvel, jnp.nan)))
+  s1 = step(bad, jnp.zeros((env.action_size,)))
+  assert float(s1.done) == 1.0 and float(s1.metrics["nonfinite"]) == 1.0
+  for x in (s1.obs["state"], s1.obs["privileged_state"], s1.reward, s1.data.qpos, s1.data.qvel,
+            s1.info["base_torque"], s1.info["oracle_torque"]):
+    assert np.all(np.isfinite(np.asarray(x)))
+  s2 = step(s1, jnp.zeros((env.action_size,)))  # continuing from it stays finite
+  assert np.all(np.isfinite(np.asarray(s2.obs["state"])))
