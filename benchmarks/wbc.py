@@ -107,6 +107,7 @@ def _piqp(problem):
 
 
 def piqp_latency(cfg, dyn, ref, n=200):
+  n = min(n, jax.tree.leaves(dyn)[0].shape[0])
   """Mean PIQP setup+solve time (s) on n sampled QPs (float64), as the paper runs it."""
   import piqp
   with jax.enable_x64(True):
