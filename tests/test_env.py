@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-import mjx_dcm
 from train import env as env_lib
 from train import randomize as R
 from wbc_jax import controller as C
@@ -117,9 +116,7 @@ def test_oracle_torque_times_alpha_is_true_model_controller():
   s1 = jax.jit(env.step)(s0, jnp.zeros((env.action_size,)))
   model = env.true_model(s1.info["model_params"])
   dyn = env._dynamics(model, s1.data, s1.data.qpos, s1.data.qvel)
-  touching = jnp.any(dyn.contact_pos[..., 2] < W.CONTACT_HEIGHT, axis=-1)
-  _, refs = mjx_dcm.step(env.walker.planner_cfg, s0.info["planner"], s1.info["command"],
-                         s1.info["time"], touching)
+  _, refs = env.walker.plan(s0.info["planner"], dyn, s1.info["command"], s1.info["time"])
   tau, _ = C.control(dyn, W.task_references(refs), env.walker.wbc_cfg,
                      s1.info["model_params"].pair_friction[:, 0])
   lim = np.asarray(env.action_scale)

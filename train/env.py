@@ -28,7 +28,6 @@ import mujoco
 from mujoco import mjx
 import numpy as np
 
-import mjx_dcm
 import robots
 from train import envs
 from train import randomize as R
@@ -207,6 +206,20 @@ class BipedEnv:
 
   # reset / step ----------------------------------------------------------------------------
   def reset(self, rng: jax.Array) -> State:
+    with jax.default_matmul_precision("highest"):  # no TF32 in physics, dynamics or the QPs
+      return self._reset(rng)
+
+  def step(self, state: State, action: jax.Array) -> State:
+    """One control step of Algorithm 1; `action` is τ_r (residual) or τ (direct), (nu,) Nm."""
+    with jax.default_matmul_precision("highest"):
+      return self._step(state, action)
+
+  def step_mbc(self, state: State, filter_time_constant: float = 0.005) -> State:
+    """The paper's MBC baseline for one control step (see `_step_mbc`)."""
+    with jax.default_matmul_precision("highest"):
+      return self._step_mbc(state, filter_time_constant)
+
+  def _reset(self, rng: jax.Array) -> State:
     k_model, k_cmd, k_noise, k_step, rng = jax.random.split(rng, 5)
     cfg = self.config
     params = (R.sample_params(self.mjx_model, k_model, self.randomization)
@@ -216,8 +229,7 @@ class BipedEnv:
     dyn_true = self._dynamics(model, data, data.qpos, data.qvel)
     planner = self.walker.init(dyn_true, 0.0)
     command = self._sample_command(k_cmd)
-    touching = jnp.any(dyn_true.contact_pos[..., 2] < W.CONTACT_HEIGHT, axis=-1)
-    planner, refs = mjx_dcm.step(self.walker.planner_cfg, planner, command, 0.0, touching)
+    planner, refs = self.walker.plan(planner, dyn_true, command, 0.0)
     qpos_n, qvel_n = R.noisy_state(k_noise, data.qpos, data.qvel, self.randomization)
     dyn_base = self._dynamics(self.mjx_model, data, qpos_n, qvel_n)
     tau_b, diag_b = self._controller(dyn_base, refs, None)
@@ -250,8 +262,7 @@ class BipedEnv:
              "qp_fallback_oracle", "terminated", "nonfinite"]
     return {k: z for k in keys}
 
-  def step(self, state: State, action: jax.Array) -> State:
-    """One control step of Algorithm 1; `action` is τ_r (residual) or τ (direct), (nu,) Nm."""
+  def _step(self, state: State, action: jax.Array) -> State:
     info = dict(state.info)
     rng, k_noise, k_step, k_cmd = jax.random.split(info["rng"], 4)
     params = info["model_params"]
@@ -273,7 +284,7 @@ class BipedEnv:
     return self._finish(state, info, rng, k_noise, k_step, k_cmd, model, params, data, q_obs,
                         v_obs, tau)
 
-  def step_mbc(self, state: State, filter_time_constant: float = 0.005) -> State:
+  def _step_mbc(self, state: State, filter_time_constant: float = 0.005) -> State:
     """The paper's MBC baseline for one control step: the base controller at 1 kHz.
 
     Each 1 ms substep low-pass filters the noisy state (first order, `filter_time_constant` s),
@@ -296,9 +307,7 @@ class BipedEnv:
       q_f = q_f.at[3:7].set(q_f[3:7] / jnp.linalg.norm(q_f[3:7]))
       v_f = v_f + a * (v_n - v_f)
       dyn_true = self._dynamics(model, d, d.qpos, d.qvel)
-      touching = jnp.any(dyn_true.contact_pos[..., 2] < W.CONTACT_HEIGHT, axis=-1)
-      planner, refs = mjx_dcm.step(self.walker.planner_cfg, planner, info["command"], t_i,
-                                   touching)
+      planner, refs = self.walker.plan(planner, dyn_true, info["command"], t_i)
       tau_i, _ = self._controller(self._dynamics(self.mjx_model, d, q_f, v_f), refs, None)
       fifo = jnp.concatenate([tau_i[None], fifo[:-1]], axis=0)  # fifo[k]: computed k ms ago
       applied = jnp.clip(fifo[info["delay"]], -self._tau_max, self._tau_max)
@@ -323,8 +332,7 @@ class BipedEnv:
     command = jnp.where(tick % period == 0, self._sample_command(k_cmd), info["command"])
 
     dyn_true = self._dynamics(model, data, data.qpos, data.qvel)
-    touching = jnp.any(dyn_true.contact_pos[..., 2] < W.CONTACT_HEIGHT, axis=-1)
-    planner, refs = mjx_dcm.step(self.walker.planner_cfg, info["planner"], command, t, touching)
+    planner, refs = self.walker.plan(info["planner"], dyn_true, command, t)
 
     # Base: nominal model, the noisy state seen Δt_delay before this tick.
     qpos_n, qvel_n = R.noisy_state(k_noise, q_obs, v_obs, self.randomization)

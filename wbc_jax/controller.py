@@ -249,6 +249,12 @@ def torques_from_solution(dyn, cfg: WBCConfig, x):
 
 
 def control(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
+  # Full float32 matmuls: on GPUs the default precision (TF32) ruins the interior point's accuracy.
+  with jax.default_matmul_precision("highest"):
+    return _control(dyn, ref, cfg, mu)
+
+
+def _control(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
   """The whole-body controller.
 
   Args:

@@ -92,10 +92,17 @@ class WalkingController:
     yaw = jnp.arctan2(dyn.foot_rot[:, 1, 0], dyn.foot_rot[:, 0, 0])
     return mjx_dcm.init(self.planner_cfg, dyn.foot_pos, yaw, t, com=dyn.com)
 
+  def plan(self, planner_state, dyn: D.Dynamics, command, t):
+    """Advances the planner to t with the touchdowns (and state) seen in `dyn`.
+
+    Returns (planner_state, References).
+    """
+    touching = jnp.any(dyn.contact_pos[..., 2] < CONTACT_HEIGHT, axis=-1)  # (2,)
+    return mjx_dcm.step(self.planner_cfg, planner_state, command, t, touching)
+
   def step(self, planner_state, dyn: D.Dynamics, command, t, mu=None):
     """One control tick. Returns (planner_state, torques (nu,), Diagnostics, References)."""
-    touching = jnp.any(dyn.contact_pos[..., 2] < CONTACT_HEIGHT, axis=-1)  # (2,)
-    planner_state, refs = mjx_dcm.step(self.planner_cfg, planner_state, command, t, touching)
+    planner_state, refs = self.plan(planner_state, dyn, command, t)
     tau, diag = C.control(dyn, task_references(refs), self.wbc_cfg, mu)
     return planner_state, tau, diag, refs
 
