@@ -19,13 +19,13 @@ from mjx_dcm.dcm import (DcmPlan, com_update, dcm_at, dcm_boundary_values, dcm_c
                          dcm_control, evaluate_plan, make_plan)
 from mjx_dcm.footsteps import LEFT, RIGHT, clip_command, plan_footsteps, step_displacement
 from mjx_dcm.planner import (Planner, PlannerState, References, init, make_planner, rollout,
-                             standing_feet, step)
+                             standing_feet, step, step_adjustment)
 from mjx_dcm.swing import sixth_order, swing_trajectory, wrap_angle
 
 __all__ = [
     "DcmPlan", "LEFT", "Planner", "PlannerConfig", "PlannerConfigError", "PlannerState", "RIGHT",
     "References", "clip_command", "com_update", "dcm_at", "dcm_boundary_values",
     "dcm_coefficients", "dcm_control", "evaluate_plan", "init", "make_plan", "make_planner",
-    "plan_footsteps", "rollout", "sixth_order", "standing_feet", "step", "step_displacement",
-    "swing_trajectory", "wrap_angle",
+    "plan_footsteps", "rollout", "sixth_order", "standing_feet", "step", "step_adjustment",
+    "step_displacement", "swing_trajectory", "wrap_angle",
 ]

@@ -43,6 +43,13 @@ class PlannerConfig:
       touchdown, the start from standing) is blended out (s). `None`: one step duration.
     touchdown_min_progress: share of the swing after which a touchdown contact event ends the
       swing early; earlier contact events are ignored.
+    step_adjustment: (sagittal, lateral) gains, along the stance foot's x and y axes, of the DCM
+      feedback through step adjustment: in single support the swing target (and the preview
+      after it) moves by the measured DCM error projected to touchdown (see `mjx_dcm.step`). 0
+      turns an axis off; 1 makes the plan after touchdown start at the projected DCM. Only used
+      when `step` is given a measured DCM.
+    max_step_adjustment: (sagittal, lateral) limits of that shift (m), >= 0. `None`: half the
+      stance width on both axes.
   """
 
   com_height: float
@@ -59,11 +66,18 @@ class PlannerConfig:
   start_double_support_duration: float | None = None
   blend_duration: float | None = None
   touchdown_min_progress: float = 0.5
+  step_adjustment: tuple[float, float] = (0.0, 0.0)
+  max_step_adjustment: tuple[float, float] | None = None
 
   def __post_init__(self):
     # Normalise sequences to tuples of floats so the config stays hashable.
     object.__setattr__(self, "max_command", tuple(float(c) for c in self.max_command))
     object.__setattr__(self, "k_xi", tuple(float(k) for k in self.k_xi))
+    object.__setattr__(self, "step_adjustment", tuple(float(k) for k in self.step_adjustment))
+    if self.max_step_adjustment is None:
+      object.__setattr__(self, "max_step_adjustment", (0.5 * float(self.stance_width),) * 2)
+    object.__setattr__(self, "max_step_adjustment",
+                       tuple(float(k) for k in self.max_step_adjustment))
     if self.start_double_support_duration is None:
       object.__setattr__(self, "start_double_support_duration", self.step_duration)
     if self.blend_duration is None:
@@ -105,6 +119,11 @@ class PlannerConfig:
     if not isinstance(self.n_preview_steps, (int, np.integer)) or self.n_preview_steps < 4:
       raise PlannerConfigError(
           f"n_preview_steps must be an integer >= 4, got {self.n_preview_steps!r}")
+    for name in ("step_adjustment", "max_step_adjustment"):
+      v = getattr(self, name)
+      if len(v) != 2 or not all(math.isfinite(k) and k >= 0.0 for k in v):
+        raise PlannerConfigError(
+            f"{name} must be two finite values >= 0 (sagittal, lateral), got {v!r}")
     if not 0.0 <= finite("touchdown_min_progress") <= 1.0:
       raise PlannerConfigError(
           f"touchdown_min_progress must be in [0, 1], got {self.touchdown_min_progress!r}")
@@ -135,6 +154,10 @@ class PlannerConfig:
   def from_robot(cls, robot, **overrides) -> "PlannerConfig":
     """Builds the config from a `robots.Robot` (gait metadata, CoM height, mass, gravity).
 
+    A line foot has no centre-of-pressure authority across its line, so in single support only a
+    step can correct a lateral DCM error: its `step_adjustment` defaults to (0, 1). A flat foot
+    corrects through its CoP (eq. 4) and keeps the nominal footsteps: (0, 0).
+
     Args:
       robot: a `robots.Robot`.
       **overrides: any field of `PlannerConfig`, replacing the robot's value.
@@ -154,6 +177,7 @@ class PlannerConfig:
         min_vx=float(gait.min_vx),
         mass=float(robot.total_mass),
         gravity=gravity if gravity > 0 else STANDARD_GRAVITY,
+        step_adjustment=(0.0, 1.0) if robot.foot_type == "line" else (0.0, 0.0),
     )
     unknown = set(overrides) - {f.name for f in dataclasses.fields(cls)}
     if unknown:
@@ -165,8 +189,12 @@ class PlannerConfig:
     """A copy with some fields changed (validated again).
 
     `start_double_support_duration` and `blend_duration` that were derived from the step
-    duration (left at `None`) follow a change of the support durations.
+    duration (left at `None`) follow a change of the support durations, and a
+    `max_step_adjustment` derived from the stance width follows a change of it.
     """
+    if "stance_width" in changes and "max_step_adjustment" not in changes:
+      if self.max_step_adjustment == (0.5 * self.stance_width,) * 2:
+        changes["max_step_adjustment"] = None
     if {"single_support_duration", "double_support_duration"} & set(changes):
       for name in ("start_double_support_duration", "blend_duration"):
         if name not in changes and getattr(self, name) == self.step_duration:

@@ -15,6 +15,13 @@ centre, at rest (VRP = DCM). The first DS, of `start_double_support_duration`, s
 the first stance foot. A zero command makes the robot step in place at the nominal stance width
 (the gait never stops), which keeps starting and stopping on the same smooth path.
 
+Step adjustment. Given the measured DCM, `step` closes the DCM loop through the footsteps: in
+single support the swing target, and the preview after it, move by the DCM error projected to
+touchdown (`step_adjustment`), which is what keeps a line foot, that cannot shift its CoP across
+its line, balanced. Given the measured feet, a touchdown replans from where the feet actually are.
+Either displacement of the footsteps is taken into the new plan at once, not blended out, so the
+DCM plan after touchdown is the one the robot can follow from its measured DCM.
+
 Continuity. Each plan's DCM is exact and continuous within itself (eq. 3 with the backward
 recursion), but a new plan generally starts from a different DCM than the old one reached. The
 mismatch (DCM and VRP) is carried by a cubic blend that starts at the old plan's DCM and VRP and
@@ -54,6 +61,8 @@ class PlannerState(NamedTuple):
     dcm: (3,) DCM reference at `time` (m).
     command: (3,) clipped command of the last replan.
     n_steps: () int32, touchdowns so far.
+    step_offset: (3,) step adjustment of the swing target (and the preview) at `time`, zero in
+      double support (m); `footstep_pos` holds the nominal footsteps.
   """
 
   time: jax.Array
@@ -70,6 +79,7 @@ class PlannerState(NamedTuple):
   dcm: jax.Array
   command: jax.Array
   n_steps: jax.Array
+  step_offset: jax.Array
 
 
 class References(NamedTuple):
@@ -95,7 +105,7 @@ class References(NamedTuple):
     swing_progress: () progress in [0, 1] of the swing foot (0 in double support).
     time_to_touchdown: () time left until the scheduled touchdown (s).
     touchdown: () bool, a touchdown (and replan) happened at this tick.
-    footsteps: (N + 2, 3) lift-off, stance and preview footsteps (m).
+    footsteps: (N + 2, 3) lift-off, stance and preview footsteps (m), step adjustment included.
     footstep_yaw: (N + 2,) their yaws (rad).
     command: (3,) the command after clipping.
     command_clipped: () bool, the given command was outside the configured limits.
@@ -224,27 +234,91 @@ def init(cfg, foot_pos: jax.Array, foot_yaw: jax.Array, t=0.0, command=None,
       time=t, cycle_start=t, ds_duration=ds_duration, stance_side=stance,
       footstep_pos=footstep_pos, footstep_yaw=footstep_yaw, plan=plan, blend_start=t,
       blend_offset=zeros3, blend_rate=zeros3, com=com0, dcm=com0, command=command,
-      n_steps=jnp.zeros((), jnp.int32))
+      n_steps=jnp.zeros((), jnp.int32), step_offset=zeros3)
   # Standing at rest: xi = x = v at the start.
   return _with_blend(cfg, state, com0, com0, t)
 
 
-def _replan(cfg, state: PlannerState, command: jax.Array, t_touchdown) -> PlannerState:
-  """The state after the swing foot lands on its target at `t_touchdown`."""
+def _replan(cfg, state: PlannerState, command: jax.Array, t_touchdown,
+            foot_pos: jax.Array | None = None) -> PlannerState:
+  """The state after the swing foot lands at `t_touchdown`.
+
+  The swing foot lands on its target plus the step adjustment, or where `foot_pos` (2, 3) says
+  (then the stance foot, the new double support's start, is taken from it too). The preview
+  follows from the landed foot. The DCM and VRP mismatch between the old plan and a new plan
+  over the nominal footsteps is blended out as usual; the part of the new plan's change that
+  comes from displaced footsteps is not, so the plan after touchdown matches the feet.
+  """
   pos, yaw = state.footstep_pos, state.footstep_yaw
   stance = (1 - state.stance_side).astype(jnp.int32)
-  ahead_pos, ahead_yaw = plan_footsteps(cfg, pos[2], yaw[2], stance, command,
-                                        cfg.n_preview_steps)
-  footstep_pos = jnp.concatenate([pos[1:3], ahead_pos])
-  footstep_yaw = jnp.concatenate([yaw[1:3], ahead_yaw])
   ds_duration = jnp.asarray(cfg.double_support_duration, pos.dtype)
+
+  def plan_from(prev, landed):
+    ahead_pos, ahead_yaw = plan_footsteps(cfg, landed, yaw[2], stance, command,
+                                          cfg.n_preview_steps)
+    footstep_pos = jnp.concatenate([prev[None], landed[None], ahead_pos])
+    footstep_yaw = jnp.concatenate([yaw[1:3], ahead_yaw])
+    return footstep_pos, footstep_yaw, _make_plan(cfg, prev, footstep_pos, ds_duration)
+
+  prev, landed = pos[1], pos[2] + state.step_offset
+  if foot_pos is not None:
+    foot_pos = jnp.asarray(foot_pos, pos.dtype)
+    # Flat floor: the heights stay the planned ones, contact detection has a tolerance.
+    prev = jnp.concatenate([foot_pos[state.stance_side, :2], pos[1, 2:]])
+    landed = jnp.concatenate([foot_pos[stance, :2], pos[2, 2:]])
+  footstep_pos, footstep_yaw, plan = plan_from(prev, landed)
+  _, _, nominal = plan_from(pos[1], pos[2])
+  # eq. (3) is linear in the waypoints: this is the new plan's change from the displacement.
+  d_xi = plan.dcm[0] - nominal.dcm[0]
+  d_vrp = plan.vrp[0] - nominal.vrp[0]
   xi_old, _, vrp_old = _dcm_reference(cfg, state, t_touchdown)
   new = state._replace(
       cycle_start=t_touchdown, ds_duration=ds_duration, stance_side=stance,
-      footstep_pos=footstep_pos, footstep_yaw=footstep_yaw,
-      plan=_make_plan(cfg, pos[1], footstep_pos, ds_duration), command=command,
-      n_steps=state.n_steps + 1)
-  return _with_blend(cfg, new, xi_old, vrp_old, t_touchdown)
+      footstep_pos=footstep_pos, footstep_yaw=footstep_yaw, plan=plan, command=command,
+      n_steps=state.n_steps + 1, step_offset=jnp.zeros_like(state.step_offset))
+  return _with_blend(cfg, new, xi_old + d_xi, vrp_old + d_vrp, t_touchdown)
+
+
+def step_adjustment(cfg, state: PlannerState, dcm_error: jax.Array, t) -> jax.Array:
+  """Step adjustment: the swing target's shift for a DCM error e_xi = xi - xi_ref at time t.
+
+  In single support the VRP stays on the stance foot, so an error grows as
+  e_xi(T) = e_xi(t) exp((T - t) / b) until the scheduled touchdown T (eq. 2). Moving the next
+  footstep and all after it by Delta moves the next plan's DCM at touchdown by (1 - alpha) Delta,
+  with alpha = alpha(0) of eq. (3) over the next double support. So
+
+    Delta = clip(K e_xi(t) exp((T - t) / b) / (1 - alpha), +-limit),
+
+  per axis of the stance foot's frame, makes the plan after touchdown start at the projected DCM
+  (K = `cfg.step_adjustment`, limit = `cfg.max_step_adjustment`). Under the open-loop dynamics
+  Delta stays constant through the swing: it only moves when the error does something the
+  projection did not foresee. Zero in double support.
+
+  Args:
+    cfg: a `PlannerConfig` (static).
+    state: `PlannerState` at t (after any touchdown).
+    dcm_error: (3,) xi - xi_ref at t (m).
+    t: scalar time (s).
+
+  Returns:
+    (3,) shift of the swing target (m), horizontal.
+  """
+  dtype = state.footstep_pos.dtype
+  b = cfg.b
+  ss_start = state.cycle_start + state.ds_duration
+  time_to_touchdown = jnp.clip(ss_start + cfg.single_support_duration - t, 0.0,
+                               cfg.single_support_duration)
+  e_touchdown = dcm_error[:2] * jnp.exp(time_to_touchdown / b)
+  yaw = state.footstep_yaw[1]
+  c, s = jnp.cos(yaw), jnp.sin(yaw)
+  rot = jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])  # stance foot frame -> world
+  alpha, _, _ = dcm_lib.dcm_coefficients(jnp.asarray(cfg.double_support_duration, dtype), b,
+                                         jnp.zeros((), dtype))
+  gain = jnp.asarray(cfg.step_adjustment, dtype) / (1.0 - alpha)
+  limit = jnp.asarray(cfg.max_step_adjustment, dtype)
+  shift = rot @ jnp.clip(gain * (rot.T @ e_touchdown), -limit, limit)
+  in_single_support = t >= ss_start
+  return jnp.where(in_single_support, jnp.concatenate([shift, jnp.zeros((1,), dtype)]), 0.0)
 
 
 def _foot_references(cfg, state: PlannerState, t):
@@ -258,8 +332,10 @@ def _foot_references(cfg, state: PlannerState, t):
   phase_progress = jnp.where(double_support, jnp.clip(tau / state.ds_duration, 0.0, 1.0),
                              swing_progress)
   pos, yaw = state.footstep_pos, state.footstep_yaw
+  # A step adjustment retargets the polynomial from lift-off; it moves the foot by the shift
+  # times q(s), so position and velocity stay continuous while the shift does.
   s_pos, s_vel, s_acc, s_yaw, s_yaw_rate, s_yaw_acc = swing_trajectory(
-      pos[0], pos[2], yaw[0], yaw[2], cfg.swing_height, t_ss, tau_swing)
+      pos[0], pos[2] + state.step_offset, yaw[0], yaw[2], cfg.swing_height, t_ss, tau_swing)
 
   is_stance = jnp.arange(2) == state.stance_side  # (2,), the single-support foot
   zeros3 = jnp.zeros((3,), dtype)
@@ -275,7 +351,8 @@ def _foot_references(cfg, state: PlannerState, t):
       time_to_touchdown=state.cycle_start + state.ds_duration + t_ss - t)
 
 
-def step(cfg, state: PlannerState, command: jax.Array, t, contact_events=None):
+def step(cfg, state: PlannerState, command: jax.Array, t, contact_events=None, dcm=None,
+         foot_pos=None):
   """Advances the planner to time t and returns the references there.
 
   Args:
@@ -287,9 +364,13 @@ def step(cfg, state: PlannerState, command: jax.Array, t, contact_events=None):
       processed per call).
     contact_events: optional (2,) bool, per foot (0 left), True when the foot touched down. A
       swing foot's event after `touchdown_min_progress` of its swing ends the step early.
+    dcm: optional (3,) measured DCM x + b x_dot (eq. 1). Given, single support adjusts the swing
+      target by the projected DCM error (`step_adjustment`, gains `cfg.step_adjustment`).
+    foot_pos: optional (2, 3) measured sole positions. Given, a touchdown replans from them.
 
   Returns:
-    (state, references): the new `PlannerState` and the `References` at t.
+    (state, references): the new `PlannerState` and the `References` at t. Without `dcm` and
+    `foot_pos` the plan is the open-loop one.
   """
   dtype = state.com.dtype
   t = jnp.asarray(t, dtype)
@@ -306,11 +387,14 @@ def step(cfg, state: PlannerState, command: jax.Array, t, contact_events=None):
            & (swing_progress >= cfg.touchdown_min_progress))
   touchdown = early | (t >= scheduled)
   # Both branches are computed; `where` keeps the shapes fixed under vmap.
-  replanned = _replan(cfg, state, command, jnp.minimum(t, scheduled))
+  replanned = _replan(cfg, state, command, jnp.minimum(t, scheduled), foot_pos)
   state = jax.tree.map(lambda a, b: jnp.where(touchdown, a, b), replanned, state)
 
   b = cfg.b
   xi, xi_dot, vrp = _dcm_reference(cfg, state, t)
+  if dcm is not None:
+    state = state._replace(step_offset=step_adjustment(
+        cfg, state, jnp.asarray(dcm, dtype) - xi, t))
   h = jnp.maximum(t - state.time, 0.0)
   com = dcm_lib.com_update(state.com, state.dcm, xi, h, b)
   com_vel = (xi - com) / b
@@ -319,13 +403,14 @@ def step(cfg, state: PlannerState, command: jax.Array, t, contact_events=None):
   state = state._replace(time=t, com=com, dcm=xi)
   refs = References(
       dcm=xi, dcm_dot=xi_dot, vrp=vrp, com=com, com_vel=com_vel, com_acc=com_acc,
-      touchdown=touchdown, footsteps=state.footstep_pos, footstep_yaw=state.footstep_yaw,
-      command=command, command_clipped=clipped, **feet)
+      touchdown=touchdown, footsteps=state.footstep_pos.at[2:].add(state.step_offset),
+      footstep_yaw=state.footstep_yaw, command=command, command_clipped=clipped, **feet)
   return state, refs
 
 
 def rollout(cfg, state: PlannerState, commands: jax.Array, times: jax.Array,
-            contact_events: jax.Array | None = None):
+            contact_events: jax.Array | None = None, dcm: jax.Array | None = None,
+            foot_pos: jax.Array | None = None):
   """`step` over a time series with `lax.scan`.
 
   Args:
@@ -334,6 +419,8 @@ def rollout(cfg, state: PlannerState, commands: jax.Array, times: jax.Array,
     commands: (T, 3) commands.
     times: (T,) times (s), increasing.
     contact_events: optional (T, 2) bool.
+    dcm: optional (T, 3) measured DCMs (see `step`).
+    foot_pos: optional (T, 2, 3) measured sole positions (see `step`).
 
   Returns:
     (state, references) with every `References` field stacked along a leading (T,) axis.
@@ -345,10 +432,10 @@ def rollout(cfg, state: PlannerState, commands: jax.Array, times: jax.Array,
     contact_events = jnp.zeros(times.shape + (2,), bool)
 
   def body(s, x):
-    c, t, e = x
-    return step(cfg, s, c, t, e)
+    c, t, e, xi, feet = x
+    return step(cfg, s, c, t, e, xi, feet)
 
-  return jax.lax.scan(body, state, (commands, times, contact_events))
+  return jax.lax.scan(body, state, (commands, times, contact_events, dcm, foot_pos))
 
 
 class Planner(NamedTuple):
@@ -356,9 +443,10 @@ class Planner(NamedTuple):
 
   Attributes:
     init: (foot_pos (2, 3), foot_yaw (2,), t=0., command=None, com=None) -> PlannerState.
-    step: (state, command (3,), t, contact_events (2,) | None) -> (PlannerState, References).
-    rollout: (state, commands (T, 3), times (T,), contact_events (T, 2) | None)
-      -> (PlannerState, References stacked over T).
+    step: (state, command (3,), t, contact_events (2,) | None, dcm (3,) | None,
+      foot_pos (2, 3) | None) -> (PlannerState, References).
+    rollout: (state, commands (T, 3), times (T,), contact_events (T, 2) | None,
+      dcm (T, 3) | None, foot_pos (T, 2, 3) | None) -> (PlannerState, References over T).
   """
 
   init: callable
@@ -372,11 +460,11 @@ def make_planner(cfg) -> Planner:
   def _init(foot_pos, foot_yaw, t=0.0, command=None, com=None):
     return init(cfg, foot_pos, foot_yaw, t, command, com)
 
-  def _step(state, command, t, contact_events=None):
-    return step(cfg, state, command, t, contact_events)
+  def _step(state, command, t, contact_events=None, dcm=None, foot_pos=None):
+    return step(cfg, state, command, t, contact_events, dcm, foot_pos)
 
-  def _rollout(state, commands, times, contact_events=None):
-    return rollout(cfg, state, commands, times, contact_events)
+  def _rollout(state, commands, times, contact_events=None, dcm=None, foot_pos=None):
+    return rollout(cfg, state, commands, times, contact_events, dcm, foot_pos)
 
   return Planner(_init, _step, _rollout)
 

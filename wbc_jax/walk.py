@@ -93,12 +93,23 @@ class WalkingController:
     return mjx_dcm.init(self.planner_cfg, dyn.foot_pos, yaw, t, com=dyn.com)
 
   def plan(self, planner_state, dyn: D.Dynamics, command, t):
-    """Advances the planner to t with the touchdowns (and state) seen in `dyn`.
+    """Advances the planner to t with the touchdowns and the state seen in `dyn`.
 
-    Returns (planner_state, References).
+    The measured DCM xi = x + b x_dot (eq. 1) drives the step adjustment in single support, and
+    the measured soles are where a touchdown replans from (see `mjx_dcm.step`).
+
+    Args:
+      planner_state: `mjx_dcm.PlannerState`.
+      dyn: `Dynamics` of the state the controller acts on (com, com_vel, foot_pos, contact_pos).
+      command: (3,) (vx, vy, wz).
+      t: scalar time (s).
+
+    Returns:
+      (planner_state, References).
     """
     touching = jnp.any(dyn.contact_pos[..., 2] < CONTACT_HEIGHT, axis=-1)  # (2,)
-    return mjx_dcm.step(self.planner_cfg, planner_state, command, t, touching)
+    dcm = dyn.com + self.planner_cfg.b * dyn.com_vel
+    return mjx_dcm.step(self.planner_cfg, planner_state, command, t, touching, dcm, dyn.foot_pos)
 
   def step(self, planner_state, dyn: D.Dynamics, command, t, mu=None):
     """One control tick. Returns (planner_state, torques (nu,), Diagnostics, References)."""
