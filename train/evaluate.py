@@ -128,8 +128,16 @@ def main(argv=None) -> int:
   kw = {}
   policy = args.policy
   if args.checkpoint:
+    import os
     from train import networks
-    actor, init_carry, exported = networks.load_exported(args.checkpoint)
+    path = args.checkpoint
+    if os.path.isdir(os.path.join(path, "export")):
+      path = os.path.join(path, "export")
+    try:
+      actor, init_carry, exported = networks.load_exported(path)
+    except (OSError, ValueError, KeyError) as e:
+      print(f"error: cannot load an exported policy from {args.checkpoint}: {e}", file=sys.stderr)
+      return 2
     kw = dict(actor=actor, init_carry=init_carry(), residual=exported.get("residual", True))
     policy = "learned"
   try:
