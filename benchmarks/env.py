@@ -82,7 +82,9 @@ def bench(robot: str, batch: int, repeats: int):
               phys_ms=1e3 * t_phys, plan_ms=1e3 * t_plan, base_ms=1e3 * t_base,
               oracle_ms=1e3 * t_orc, ratio=t_bare / t_env,
               mem_per_env_kb=(peak / batch / 1024) if peak else float("nan"),
-              finite=bool(jnp.all(jnp.isfinite(state.obs["state"]))))
+              finite=bool(jnp.all(jnp.isfinite(state.obs["state"]))),
+              fallback_base=float(jnp.mean(state.metrics["qp_fallback_base"])),
+              fallback_oracle=float(jnp.mean(state.metrics["qp_fallback_oracle"])))
 
 
 def main():
@@ -96,15 +98,16 @@ def main():
   lines = [f"Device: {dev.device_kind} ({dev.platform}); jax {jax.__version__}", "",
            "| robot | envs | env ctrl steps/s | env step ms | bare physics steps/s (5 substeps) | "
            "env / bare | physics ms (randomized) | planner ms | base WBC ms | oracle WBC ms | "
-           "peak mem / env KiB | env compile s |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "peak mem / env KiB | env compile s | QP fallback base / oracle |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
   for robot in args.robots.split(","):
     for b in [int(x) for x in args.batches.split(",")]:
       r = bench(robot, b, args.repeats)
       lines.append(f"| {robot} | {b} | {r['env_sps']:,.0f} | {r['env_ms']:.2f} | "
                    f"{r['bare_sps']:,.0f} | {100 * r['ratio']:.0f}% | {r['phys_ms']:.2f} | "
                    f"{r['plan_ms']:.2f} | {r['base_ms']:.2f} | {r['oracle_ms']:.2f} | "
-                   f"{r['mem_per_env_kb']:.0f} | {r['env_compile']:.0f} |")
+                   f"{r['mem_per_env_kb']:.0f} | {r['env_compile']:.0f} | "
+                   f"{r['fallback_base']:.3f} / {r['fallback_oracle']:.3f} |")
       print(lines[-1], flush=True)
   text = "\n".join(lines)
   print(text)
