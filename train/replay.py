@@ -1,0 +1,496 @@
+"""Replay a policy in plain C MuJoCo, with the env's randomization, timing and delay.
+
+    python -m train.replay --policy {DIR,base,oracle} --robot NAME --seconds S [--beta B] \
+        [--episodes N] [--seed S] [--json] [--video out.mp4]
+
+DIR is a `train.run` output directory (or its `export/`), as written by
+`train.networks.export_policy`. Each episode mirrors one `train.env.BipedEnv` episode, step for
+step, with `mujoco.mj_step` in place of `mjx.step`:
+
+* physics at 1 kHz on the *true* model M′: a copy of the C `MjModel` carrying the sampled
+  `ModelParams` (masses, inertias, joint friction and damping, floor friction);
+* control at 200 Hz: α_t · clip(τ_b,t + τ_r,t) (residual) or α_t · clip(τ_t) (direct torque),
+  held for the 5 substeps;
+* the base torque τ_b,t+1 from the noisy state seen Δt_delay substeps before the tick, on the
+  *nominal* model (`wbc_jax.dynamics.from_mujoco`, then the env's own jitted planner and WBC);
+* the random streams of the env: the same key splits, in the same order, through the env's own
+  sampling functions (`train.randomize.sample_params`, `sample_step`, `noisy_state`,
+  `BipedEnv._sample_command`). Episode i of seed s uses key i of
+  `jax.random.split(jax.random.PRNGKey(s), episodes)`, as `train.evaluate` does.
+
+The C and MJX physics differ slightly, so trajectories drift apart; the statistics (success
+rate, tracking) are what agree. One episode prints the walking CLI's JSON
+(`wbc_jax.walk.summarize`); several print the evaluation's success rate and tracking.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import json
+import os
+import sys
+import time
+import types
+from typing import Any, Callable, List, Optional
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from train import env as env_lib
+from train import randomize as R
+from wbc_jax import dynamics as D
+from wbc_jax import walk as W
+
+SCRIPTED = ("base", "oracle")
+
+
+class ReplayError(Exception):
+  """A bad command line: unknown policy, unreadable export, mismatched robot or sizes."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Policies.
+
+
+@dataclasses.dataclass(frozen=True)
+class Policy:
+  """What acts on the replay.
+
+  Attributes:
+    name: "base", "oracle" or "learned".
+    residual: the action is τ_r added to τ_b, else the full torque.
+    policy_fn: for "learned", `(carry, obs (obs_size,)) -> (carry, action (nu,))`.
+    init_carry: for "learned", `() -> carry` at each episode start.
+    config: the export's config.json ({} for scripted policies).
+  """
+
+  name: str
+  residual: bool
+  policy_fn: Optional[Callable] = None
+  init_carry: Optional[Callable] = None
+  config: Any = dataclasses.field(default_factory=dict)
+
+
+def _export_dir(path: str) -> str:
+  """`path` itself or its `export/`, whichever holds the export's config.json."""
+  for d in (path, os.path.join(path, "export")):
+    if os.path.isfile(os.path.join(d, "config.json")):
+      return d
+  return path
+
+
+def load_policy(spec: str) -> Policy:
+  """"base", "oracle", or an export directory (a `train.run` DIR or its `export/`).
+
+  Raises:
+    ReplayError: `spec` is no scripted policy and no readable export.
+  """
+  if spec in SCRIPTED:
+    return Policy(spec, residual=spec != "oracle")
+  if not os.path.isdir(spec):
+    raise ReplayError(f"--policy {spec!r} is neither one of {SCRIPTED} nor a directory")
+  d = _export_dir(spec)
+  missing = [f for f in ("config.json", "params.msgpack") if not os.path.isfile(os.path.join(d, f))]
+  if missing:
+    raise ReplayError(f"--policy {spec!r}: no exported policy there (missing "
+                      f"{', '.join(missing)}; train.run writes them to DIR/export/)")
+  from train import networks  # flax, only for learned policies
+  try:
+    exported = networks.load_exported(d)
+    carry = exported.init_carry()
+    n = int(exported.config["observation_size"])
+    nu = int(exported.config["action_size"])
+    _, action = exported.policy_fn(carry, jnp.zeros((n,)))  # checks the params fit the network
+    if tuple(action.shape) != (nu,):
+      raise ValueError(f"the network gives actions of shape {tuple(action.shape)}, not ({nu},)")
+  except Exception as e:  # corrupt msgpack/JSON, missing keys, params that don't fit: one message
+    raise ReplayError(f"--policy {spec!r}: cannot load the exported policy in {d}: "
+                      f"{type(e).__name__}: {e}") from None
+  return Policy("learned", bool(exported.config.get("residual", True)), exported.policy_fn,
+                exported.init_carry, exported.config)
+
+
+# ---------------------------------------------------------------------------------------------
+# The episode.
+
+
+@dataclasses.dataclass
+class Episode:
+  """The host-side state of one replayed episode (mutable; `Replay.step` advances it).
+
+  Attributes:
+    model: the true, randomized C model M′.
+    data: its data.
+    info: the env's per-step info that the replay needs (jax arrays, as in `BipedEnv`).
+    obs: the actor observation obs["state"] at the current tick, (obs_size,).
+    carry: the learned policy's recurrent state (None for scripted policies).
+    steps: control steps taken.
+    done: the episode terminated (‖e_ξ‖ > 0.2 m, a fall, or a non-finite / reset C state).
+    reason: why it terminated ("dcm", "fall", "nonfinite") or None.
+  """
+
+  model: mujoco.MjModel
+  data: mujoco.MjData
+  info: dict
+  obs: np.ndarray
+  carry: Any = None
+  steps: int = 0
+  done: bool = False
+  reason: Optional[str] = None
+
+
+class Replay:
+  """`BipedEnv` episodes in C MuJoCo, for a scripted or exported policy.
+
+  Args:
+    robot: a `robots.names()` entry with a registered `BipedEnv`.
+    policy: a `Policy` (see `load_policy`).
+    beta: randomization level (Table I).
+    seconds: episode length (s).
+    env_overrides: further `BipedEnv` options (`EnvConfig` fields, `randomization=`).
+  """
+
+  def __init__(self, robot: str, policy: Policy, beta: float = 1.0, seconds: float = 5.0,
+               **env_overrides):
+    self.policy = policy
+    self.env = env = env_lib.BipedEnv(robot, residual=policy.residual, beta=beta,
+                                      episode_seconds=seconds, **env_overrides)
+    if policy.name == "learned":
+      n, nu = int(policy.config["observation_size"]), int(policy.config["action_size"])
+      if (n,) != env.observation_size["state"] or nu != env.action_size:
+        raise ReplayError(
+            f"the exported policy takes {n} observations and gives {nu} torques; {robot}'s env "
+            f"has {env.observation_size['state'][0]} and {env.action_size}")
+    self.nominal = env.mj_model
+    self._nominal_data = mujoco.MjData(self.nominal)
+    self._spec = env.walker.spec
+    self._tau_max = np.asarray(env.action_scale, np.float32)
+    self._home = np.asarray(env._home, np.float64)  # the env's float32 home posture
+    self._n_steps = env.config.episode_length
+    with_oracle = policy.name == "oracle"
+    self._reset_head = jax.jit(self._reset_head_fn)
+    self._step_head = jax.jit(self._step_head_fn)
+    self._init_planner = jax.jit(env.walker.init)
+    self._tick = jax.jit(lambda *a: self._tick_fn(*a, with_oracle=with_oracle))
+
+  @property
+  def episode_length(self) -> int:
+    return self._n_steps
+
+  # Jitted pieces: the env's own functions, key for key -------------------------------------
+  def _reset_head_fn(self, key):
+    """`BipedEnv._reset` up to the dynamics: (params, command, k_step, rng, qpos_n, qvel_n)."""
+    env = self.env
+    k_model, k_cmd, k_noise, k_step, rng = jax.random.split(key, 5)
+    params = (R.sample_params(env.mjx_model, k_model, env.randomization)
+              if env.config.randomize_model else R.nominal_params(env.mjx_model))
+    command = env._sample_command(k_cmd)
+    qvel = jnp.zeros((env.mjx_model.nv,), env._home.dtype)
+    qpos_n, qvel_n = R.noisy_state(k_noise, env._home, qvel, env.randomization)
+    return params, command, k_step, rng, qpos_n, qvel_n
+
+  def _step_head_fn(self, rng, q_obs, v_obs, t, command):
+    """`BipedEnv._step`'s key split and `_finish`'s clock, command and noise.
+
+    Args:
+      rng: the episode's key after the last tick.
+      q_obs, v_obs: (nq,), (nv,) the true state Δt_delay substeps before this tick.
+      t: () time of the last tick (s, float32 as in the env).
+      command: (3,) the command in effect.
+
+    Returns:
+      (rng, k_step, t, command, qpos_n (nq,), qvel_n (nv,)) at this tick.
+    """
+    env = self.env
+    rng, k_noise, k_step, k_cmd = jax.random.split(rng, 4)
+    t = t + env_lib.CTRL_DT
+    period = int(round(env.config.command_period / env_lib.CTRL_DT))
+    tick = jnp.round(t / env_lib.CTRL_DT).astype(jnp.int32)
+    command = jnp.where(tick % period == 0, env._sample_command(k_cmd), command)
+    qpos_n, qvel_n = R.noisy_state(k_noise, q_obs, v_obs, env.randomization)
+    return rng, k_step, t, command, qpos_n, qvel_n
+
+  def _tick_fn(self, planner, dyn_true, dyn_base, command, t, k_step, mu, qpos_n, qvel_n, qpos,
+               qvel, tau, tau_prev, oracle_prev, finite, with_oracle):
+    """`BipedEnv._finish` from the planner on: references, τ_b, α, delay, τ*, errors, obs."""
+    env = self.env
+    with jax.default_matmul_precision("highest"):
+      planner, refs = env.walker.plan(planner, dyn_true, command, t)
+      tau_b, diag_b = env._controller(dyn_base, refs, None)
+      alpha, delay = R.sample_step(k_step, env.randomization)
+      if with_oracle:
+        tau_o, diag_o = env._controller(dyn_true, refs, mu)
+        tau_star = jnp.clip(tau_o / alpha, -env._tau_max, env._tau_max)
+        fallback = diag_o.fallback
+      else:
+        tau_star, fallback = jnp.zeros_like(tau_b), diag_b.fallback
+      e_dcm_b, e_foot_b, _ = env._errors(dyn_base, refs)
+      e_dcm, e_foot, e_rot = env._errors(dyn_true, refs)
+      terminated = env_lib.termination(env.config, e_dcm, qpos[2], finite, env._fall_z)
+      terms = env_lib.reward_terms(env.rewards, e_dcm, e_foot, e_rot, tau, oracle_prev, tau_prev,
+                                   terminated)
+      terms = jax.tree.map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), terms)
+      data = types.SimpleNamespace(qpos=qpos, qvel=qvel)
+      obs = env._obs(qpos_n, qvel_n, tau_b, tau, e_dcm_b, e_foot_b, data, tau_star, e_dcm, e_foot)
+    return {
+        "planner": planner, "base_torque": tau_b, "oracle_torque": tau_star, "alpha": alpha,
+        "delay": delay, "obs": obs["state"], "terminated": terminated,
+        "dcm_error": jnp.linalg.norm(e_dcm), "foot_error": jnp.linalg.norm(e_foot, axis=-1),
+        "return_no_torque": sum(terms.values()) - terms["torque"], "fallback": fallback,
+        "planner_command": planner.command,
+    }
+
+  # Host side -------------------------------------------------------------------------------
+  def true_model(self, params: R.ModelParams) -> mujoco.MjModel:
+    """A copy of the nominal C model with the sampled fields of `params` (as `apply_params`).
+
+    Like `apply_params` on MJX, only the fields change: constants derived from them at compile
+    time (`mj_setConst`: invweights, subtree masses) stay nominal, as they do in the env.
+    """
+    m = copy.deepcopy(self.nominal)
+    p = jax.device_get(params)
+    m.body_mass[:] = p.body_mass
+    m.body_inertia[:] = p.body_inertia
+    m.dof_frictionloss[:] = p.dof_frictionloss
+    m.dof_damping[:] = p.dof_damping
+    m.pair_friction[:] = p.pair_friction
+    return m
+
+  def _dynamics(self, m, d) -> D.Dynamics:
+    D.forward_mujoco(m, d)
+    return D.from_mujoco(m, d, self._spec)
+
+  def _base_dynamics(self, qpos_n, qvel_n) -> D.Dynamics:
+    """The base policy's belief: the nominal model at the noisy state."""
+    d = self._nominal_data
+    d.qpos[:], d.qvel[:] = np.asarray(qpos_n), np.asarray(qvel_n)
+    return self._dynamics(self.nominal, d)
+
+  def _apply_tick(self, ep: Episode, out: dict, rng, command, t, mu):
+    ep.info.update(rng=rng, command=command, time=t, mu=mu, planner=out["planner"],
+                   base_torque=out["base_torque"], oracle_torque=out["oracle_torque"],
+                   alpha=out["alpha"], delay=out["delay"], fallback=out["fallback"])
+    ep.obs = out["obs"]
+
+  def reset(self, key: jax.Array) -> Episode:
+    """`BipedEnv.reset(key)` in C MuJoCo: the true model, the home state and the first tick."""
+    env = self.env
+    params, command, k_step, rng, qpos_n, qvel_n = self._reset_head(key)
+    m = self.true_model(params)
+    d = mujoco.MjData(m)
+    d.qpos[:] = self._home
+    dyn_true = self._dynamics(m, d)
+    planner = self._init_planner(dyn_true, 0.0)
+    dyn_base = self._base_dynamics(qpos_n, qvel_n)
+    zeros = jnp.zeros((env.action_size,), jnp.float32)
+    mu = params.pair_friction[:, 0]
+    t = jnp.zeros((), jnp.float32)
+    out = self._tick(planner, dyn_true, dyn_base, command, t, k_step, mu, qpos_n, qvel_n,
+                     d.qpos, d.qvel, zeros, zeros, zeros, True)
+    ep = Episode(model=m, data=d, info={"last_torque": zeros}, obs=out["obs"])
+    self._apply_tick(ep, out, rng, command, t, mu)
+    if self.policy.name == "learned":
+      ep.carry = self.policy.init_carry()
+    return ep
+
+  def action(self, ep: Episode) -> np.ndarray:
+    """The policy's action at the current tick: τ_r (residual) or τ (direct), (nu,) N·m."""
+    if self.policy.name == "base":
+      return np.zeros((self.env.action_size,), np.float32)
+    if self.policy.name == "oracle":
+      return np.asarray(ep.info["oracle_torque"])
+    ep.carry, a = self.policy.policy_fn(ep.carry, ep.obs)
+    return np.asarray(a)
+
+  def step(self, ep: Episode, action: Optional[np.ndarray] = None) -> dict:
+    """One control step of Algorithm 1 (`BipedEnv.step`) in C MuJoCo; advances `ep`.
+
+    Args:
+      ep: the episode (from `reset`), not done.
+      action: τ_r or τ (nu,); by default the policy's.
+
+    Returns:
+      This step's row: time (s), dcm_error (m), foot_error (2,) m, base_pos (3,), base_yaw,
+      command (3,) (the planner's, clipped), fallback (the QP behind the applied torque),
+      saturation (share of joints at their limit), return_no_torque, terminated.
+    """
+    info = ep.info
+    a = self.action(ep) if action is None else np.asarray(action, np.float32)
+    a = np.where(np.isfinite(a), a, 0.0).astype(np.float32)
+    tau = a + np.asarray(info["base_torque"]) if self.policy.residual else a
+    tau = np.clip(tau, -self._tau_max, self._tau_max)
+    m, d = ep.model, ep.data
+    d.ctrl[:] = np.float32(info["alpha"]) * tau  # float32, as in the env
+    n_before = env_lib.SUBSTEPS - int(info["delay"])
+    bad_before = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
+    q_obs, v_obs = d.qpos.copy(), d.qvel.copy()
+    for i in range(env_lib.SUBSTEPS):
+      mujoco.mj_step(m, d)
+      if i + 1 == n_before:
+        q_obs, v_obs = d.qpos.copy(), d.qvel.copy()
+    # C MuJoCo resets a diverging state to qpos0 (with a warning); the env sees NaNs instead.
+    finite = (d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number == bad_before
+              and np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel)))
+    rng, k_step, t, command, qpos_n, qvel_n = self._step_head(info["rng"], q_obs, v_obs,
+                                                              info["time"], info["command"])
+    dyn_true = self._dynamics(m, d)
+    dyn_base = self._base_dynamics(qpos_n, qvel_n)
+    out = self._tick(info["planner"], dyn_true, dyn_base, command, t, k_step, info["mu"], qpos_n,
+                     qvel_n, d.qpos, d.qvel, jnp.asarray(tau), info["last_torque"],
+                     info["oracle_torque"], finite)
+    row = {
+        "time": float(t), "dcm_error": float(out["dcm_error"]),
+        "foot_error": np.asarray(out["foot_error"]), "base_pos": d.qpos[:3].copy(),
+        "base_yaw": float(W._yaw_of_quat(d.qpos[3:7])),
+        "command": np.asarray(out["planner_command"]), "fallback": bool(info["fallback"]),
+        "saturation": float(np.mean(np.abs(tau) >= 0.999 * self._tau_max)),
+        "return_no_torque": float(out["return_no_torque"]),
+        "terminated": bool(out["terminated"]),
+    }
+    self._apply_tick(ep, out, rng, command, t, info["mu"])
+    ep.info["last_torque"] = jnp.asarray(tau)
+    ep.steps += 1
+    if row["terminated"]:
+      ep.done = True
+      ep.reason = ("nonfinite" if not finite else
+                   "fall" if d.qpos[2] < self.env._fall_z else "dcm")
+    return row
+
+  def run(self, key: jax.Array, max_steps: Optional[int] = None, frames: Optional[list] = None,
+          fps: int = 30) -> tuple[List[dict], Episode]:
+    """One episode of `episode_length` steps (or `max_steps`), stopped at its termination.
+
+    Returns:
+      (rows, final Episode); with `frames`, appends rendered frames to it.
+    """
+    ep = self.reset(key)
+    rows = []
+    renderer = W._renderer(self.nominal) if frames is not None else None
+    every = max(1, int(round(1 / (fps * env_lib.CTRL_DT))))
+    for k in range(self._n_steps if max_steps is None else max_steps):
+      rows.append(self.step(ep))
+      if renderer is not None and k % every == 0:
+        frames.append(W._frame(renderer, ep.model, ep.data))
+      if ep.done:
+        break
+    return rows, ep
+
+
+def to_log(rows: List[dict]) -> W.Log:
+  """Rows of `Replay.step` as the walking CLI's `Log`."""
+  col = lambda k: np.asarray([r[k] for r in rows])
+  return W.Log(time=col("time"), dcm_error=col("dcm_error"), foot_error=col("foot_error"),
+               base_pos=col("base_pos"), base_yaw=col("base_yaw"), command=col("command"),
+               fallback=col("fallback"), saturation=col("saturation"))
+
+
+def _check_video_writer():
+  for mod in ("mediapy", "imageio"):
+    try:
+      __import__(mod)
+      return
+    except ImportError:
+      pass
+  raise ReplayError("--video needs mediapy or imageio (pip install -e '.[notebook]')")
+
+
+def replay(robot: str, policy: str = "base", beta: float = 1.0, seconds: float = 5.0,
+           episodes: int = 1, seed: int = 0, video: Optional[str] = None, **env_overrides) -> dict:
+  """Replays `episodes` episodes of seed `seed`, as `train.evaluate` draws them.
+
+  Returns:
+    With one episode, the walking CLI's JSON (`wbc_jax.walk.summarize`) plus the termination
+    reason; with several, the evaluation's metrics (success rate, DCM and foot tracking in cm as
+    mean ± std over episodes of each episode's mean, return without R_τ).
+
+  Raises:
+    ReplayError: bad policy, robot/policy mismatch, or no way to write the video.
+  """
+  pol = load_policy(policy)
+  exported_robot = pol.config.get("robot")
+  if exported_robot and exported_robot != robot:
+    raise ReplayError(f"the exported policy was trained on {exported_robot!r}, not {robot!r}")
+  if video:
+    _check_video_writer()
+  try:
+    rep = Replay(robot, pol, beta, seconds, **env_overrides)
+  except KeyError as e:
+    raise ReplayError(f"unknown robot {robot!r}: {e}") from None
+  keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
+  t0 = time.perf_counter()
+  logs = []
+  frames = [] if video else None
+  for i in range(episodes):
+    try:
+      rows, ep = rep.run(keys[i], frames=frames if i == 0 else None)
+    except RuntimeError as e:  # no offscreen GL for the video
+      raise ReplayError(str(e)) from None
+    logs.append((rows, ep))
+  wall = time.perf_counter() - t0
+  name = policy if pol.name != "learned" else "learned"
+  if episodes == 1:
+    rows, ep = logs[0]
+    out = W.summarize(to_log(rows), ep.done, ep.steps * rep.env.dt, seconds)
+    out.update(termination=ep.reason, return_no_torque=round(sum(r["return_no_torque"]
+                                                                 for r in rows), 3))
+  else:
+    dcm = np.array([100 * np.mean([r["dcm_error"] for r in rows]) for rows, _ in logs])
+    foot = np.array([100 * np.mean([np.mean(r["foot_error"]) for r in rows]) for rows, _ in logs])
+    ret = np.array([sum(r["return_no_torque"] for r in rows) for rows, _ in logs])
+    out = {
+        "success_rate": float(100 * np.mean([not ep.done for _, ep in logs])),
+        "dcm_tracking_cm": [float(dcm.mean()), float(dcm.std())],
+        "foot_tracking_cm": [float(foot.mean()), float(foot.std())],
+        "return": float(ret.mean()),
+        "survived_s": [round(ep.steps * rep.env.dt, 3) for _, ep in logs],
+        "terminations": [ep.reason for _, ep in logs],
+    }
+  out.update(robot=robot, policy=name, backend="mujoco", beta=beta, episodes=episodes, seed=seed,
+             seconds=seconds, wall_time_s=round(wall, 2))
+  if video:
+    W._write_video(video, frames)
+    out["video"] = video
+  return out
+
+
+def main(argv=None) -> int:
+  ap = argparse.ArgumentParser(prog="python -m train.replay", description=__doc__.split("\n")[0])
+  ap.add_argument("--policy", required=True,
+                  help="base, oracle, or an exported policy (a train.run DIR or its export/)")
+  ap.add_argument("--robot", default=None, help="default: the export's robot, else kangaroo")
+  ap.add_argument("--seconds", type=float, default=5.0)
+  ap.add_argument("--beta", type=float, default=1.0)
+  ap.add_argument("--episodes", type=int, default=1)
+  ap.add_argument("--seed", type=int, default=0)
+  ap.add_argument("--json", action="store_true", help="one line of JSON")
+  ap.add_argument("--video", help="mp4 of the first episode (needs mediapy or imageio, and GL)")
+  args = ap.parse_args(argv)
+  try:
+    robot = args.robot
+    if robot is None:
+      robot = (load_policy(args.policy).config.get("robot")
+               if args.policy not in SCRIPTED else None) or "kangaroo"
+    if args.episodes < 1:
+      raise ReplayError("--episodes must be at least 1")
+    out = replay(robot, args.policy, args.beta, args.seconds, args.episodes, args.seed,
+                 args.video)
+  except (ReplayError, ValueError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  if args.json or args.episodes == 1:
+    print(json.dumps(out) if args.json else json.dumps(out, indent=2))
+  else:
+    print(f"{out['robot']} {out['policy']} beta={out['beta']} (C MuJoCo): success "
+          f"{out['success_rate']:.0f}%, DCM {out['dcm_tracking_cm'][0]:.2f}±"
+          f"{out['dcm_tracking_cm'][1]:.2f} cm, foot {out['foot_tracking_cm'][0]:.2f}±"
+          f"{out['foot_tracking_cm'][1]:.2f} cm, return {out['return']:.0f} "
+          f"({out['episodes']} episodes, {out['wall_time_s']} s)")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
