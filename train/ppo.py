@@ -8,6 +8,20 @@ One update:
      L_total = w_rl L_rl + w_sup L_sup (eq. 9) with truncated BPTT over the T steps.
   3. Merge the rollout's observations into the running normalizer.
 
+Data-parallel training (`make_ppo(..., devices=[...])`, see docs/multi_gpu.md): the B envs are
+split over a 1-D device mesh (axis `ENV_AXIS`), and one update computes the same numbers as on one
+device with the same B, up to float summation order:
+  - the rollout runs per device (`jax.shard_map`) on B / N envs; each device draws the (B, nu)
+    action noise of the whole batch and keeps its rows, so every env gets the noise it would get
+    on one device; episode sums are `psum`med;
+  - the rollout is then all-gathered once per update; every device draws the same permutation
+    and takes its B / (M N) envs of each of the M minibatches, so minibatch m is the same set of
+    envs as on one device;
+  - the loss is written on global, env-sharded arrays (XLA SPMD), so its means, the advantage
+    normalization and the gradient are over the whole minibatch: the gradient all-reduce is
+    inserted by the compiler; params and optimizer state are replicated;
+  - the normalizer is updated from the gathered rollout: the single-device computation itself.
+
 Methods (`METHODS`): `bor` residual with w_sup = 10 (the paper's), `or` direct torque with
 w_sup = 10, `resrl` residual with w_sup = 0 (the env keeps its R_tau reward), `il` w_rl = 0.
 """
@@ -15,13 +29,15 @@ w_sup = 10, `resrl` residual with w_sup = 0 (the env keeps its R_tau reward), `i
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
-from typing import Any, Callable, Dict, Mapping, NamedTuple, Optional
+from typing import Any, Callable, Dict, Mapping, NamedTuple, Optional, Sequence, Union
 
 from flax import struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from train import losses
@@ -241,6 +257,11 @@ class PPO(NamedTuple):
     reset: `(key) -> RolloutState`.
     unroll: `(policy_params, normalizer, RolloutState, key) -> (Rollout, RolloutState, stats)`.
     training_step: jitted `(TrainingState, RolloutState) -> (TrainingState, RolloutState, metrics)`.
+    mesh: the 1-D device mesh (axis `ENV_AXIS`) of data-parallel training; None on one device.
+      With a mesh, `init` returns a replicated state, `reset` an env-sharded `RolloutState`, and
+      `unroll` is the per-device function (call it inside `shard_map`).
+    place: `(TrainingState) -> TrainingState` on the devices `training_step` expects (e.g. a
+      restored checkpoint; replicated over the mesh); identity on one device.
   """
   networks: networks_lib.PPONetworks
   env: Any
@@ -249,6 +270,8 @@ class PPO(NamedTuple):
   reset: Callable
   unroll: Callable
   training_step: Callable
+  mesh: Optional[jax.sharding.Mesh] = None
+  place: Callable = lambda ts: ts
 
 
 def sup_target(info: Mapping[str, jax.Array], residual: bool) -> jax.Array:
@@ -279,11 +302,98 @@ def shuffle_minibatches(rollout: losses.Rollout, key: jax.Array,
       bootstrap_obs=jax.tree.map(lambda x: split_envs(x, 0), rollout.bootstrap_obs))
 
 
-def make_ppo(env, cfg: PPOConfig) -> PPO:
-  """Builds the networks, the batched env and the jitted update for `env` (a single env)."""
+def shard_of_minibatches(rollout: losses.Rollout, key: jax.Array, num_minibatches: int,
+                         num_shards: int, shard_index: jax.Array) -> losses.Rollout:
+  """This shard's part of every minibatch of `shuffle_minibatches(rollout, key, ...)`.
+
+  `rollout` holds all B envs; with the same key, minibatch m of `shuffle_minibatches` is the
+  concatenation over shards s = 0..N-1 of minibatch m here: [T, B, ...] -> [M, T, B / (M N), ...]
+  (initial carry and bootstrap observation [B, ...] -> [M, B / (M N), ...]).
+
+  Args:
+    rollout: `Rollout` of the whole batch, [T, B] transitions.
+    key: the epoch's shuffle key (the same on every shard).
+    num_minibatches: M; M * N must divide B.
+    num_shards: N.
+    shard_index: () int, this shard's index in [0, N).
+  """
+  num_envs = rollout.transitions.reward.shape[1]
+  perm = jax.random.permutation(key, num_envs)
+  mine = jnp.reshape(perm, (num_minibatches, num_shards, -1))[:, shard_index]
+  mine = jnp.reshape(mine, (-1,))
+
+  def split_envs(x, axis):
+    x = jnp.take(x, mine, axis=axis)
+    x = jnp.reshape(x, x.shape[:axis] + (num_minibatches, -1) + x.shape[axis + 1:])
+    return jnp.moveaxis(x, axis, 0)
+
+  return losses.Rollout(
+      transitions=jax.tree.map(lambda x: split_envs(x, 1), rollout.transitions),
+      initial_carry=jax.tree.map(lambda x: split_envs(x, 0), rollout.initial_carry),
+      bootstrap_obs=jax.tree.map(lambda x: split_envs(x, 0), rollout.bootstrap_obs))
+
+
+ENV_AXIS = "envs"  # mesh axis name of data-parallel training
+
+
+def resolve_devices(spec: Union[int, str] = 1) -> list:
+  """The devices of data-parallel training: `spec` ("all" or N) local devices of every process.
+
+  Ordered process by process, so process p owns a contiguous block of the global env batch
+  (after `jax.distributed.initialize`, B = num_processes * N * envs per device).
+
+  Raises:
+    ValueError: N is not positive or above `jax.local_device_count()`.
+  """
+  local = jax.local_device_count()
+  n = local if str(spec).strip().lower() == "all" else int(spec)
+  if not 1 <= n <= local:
+    raise ValueError(f"--devices {spec}: this process has {local} local device(s) "
+                     f"({jax.local_devices()[0].platform})")
+  by_process: Dict[int, list] = {}
+  for d in jax.devices():
+    by_process.setdefault(d.process_index, []).append(d)
+  return [d for p in sorted(by_process) for d in sorted(by_process[p], key=lambda d: d.id)[:n]]
+
+
+def _action_noise(key: jax.Array, shape, axis_name: Optional[str]) -> jax.Array:
+  """Standard normal action noise of this device's envs, shape (b, nu).
+
+  Under `shard_map` every device draws the (N b, nu) noise of the whole batch from the same key
+  and keeps its own rows, so env i gets the same noise for any device count (N b nu normals per
+  step per device, negligible next to an env step).
+  """
+  if axis_name is None:
+    return jax.random.normal(key, shape)
+  rows = shape[0]
+  full = jax.random.normal(key, (rows * jax.lax.axis_size(axis_name),) + tuple(shape[1:]))
+  return jax.lax.dynamic_slice_in_dim(full, jax.lax.axis_index(axis_name) * rows, rows)
+
+
+def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PPO:
+  """Builds the networks, the batched env and the jitted update for `env` (a single env).
+
+  Args:
+    env: a single env following the `train.envs` contract.
+    cfg: the run's config; `cfg.num_envs` is the global batch B.
+    devices: more than one device (e.g. `resolve_devices("all")`) trains data-parallel over them
+      (see the module docstring); None or one device is the single-device path.
+
+  Raises:
+    ValueError: num_minibatches (times the device count) does not divide num_envs.
+  """
   if cfg.num_envs % cfg.num_minibatches:
     raise ValueError(f"num_minibatches={cfg.num_minibatches} must divide "
                      f"num_envs={cfg.num_envs}")
+  devices = list(devices) if devices is not None else []
+  num_shards = max(len(devices), 1)
+  if cfg.num_envs % num_shards:
+    raise ValueError(f"num_envs={cfg.num_envs} must be divisible by the device count "
+                     f"{num_shards} (each device steps num_envs / {num_shards} envs)")
+  if num_shards > 1 and (cfg.num_envs // num_shards) % cfg.num_minibatches:
+    raise ValueError(f"num_envs={cfg.num_envs} must be divisible by num_minibatches x devices = "
+                     f"{cfg.num_minibatches} x {num_shards} (each device takes an equal part of "
+                     f"every minibatch)")
   nets = networks_lib.make_networks(cfg.network, env.observation_size, env.action_size,
                                     env.action_scale)
   train_env = wrappers.wrap_for_training(env, cfg.episode_length, cfg.action_repeat,
@@ -307,15 +417,20 @@ def make_ppo(env, cfg: PPOConfig) -> PPO:
     return RolloutState(env_state, networks_lib.init_carry(cfg.network, (cfg.num_envs,)),
                         jnp.ones((cfg.num_envs,)))
 
-  def unroll(policy_params, normalizer, rollout_state: RolloutState, key: jax.Array):
-    """T env steps of the B envs; returns ([T, B] rollout, new state, episode stats)."""
+  def unroll(policy_params, normalizer, rollout_state: RolloutState, key: jax.Array,
+             axis_name: Optional[str] = None):
+    """T env steps of the B envs; returns ([T, B] rollout, new state, episode stats).
+
+    With `axis_name` (inside `shard_map`), B is this device's envs and the action noise is its
+    rows of the whole batch's noise; the stats are this device's sums.
+    """
     def step(carry, key_t):
       env_state, policy_carry, start = carry
       policy_carry = networks_lib.reset_carry(policy_carry, start, cfg.network)
       obs = networks_lib.normalize(normalizer["state"], env_state.obs["state"],
                                    cfg.network.obs_clip)
       policy_carry, mean, log_std = nets.actor.apply(policy_params, policy_carry, obs)
-      action = mean + jnp.exp(log_std) * jax.random.normal(key_t, mean.shape)
+      action = mean + jnp.exp(log_std) * _action_noise(key_t, mean.shape, axis_name)
       next_state = train_env.step(env_state, action)
       truncation = next_state.info["truncation"]
       transition = losses.Transition(
@@ -349,31 +464,97 @@ def make_ppo(env, cfg: PPOConfig) -> PPO:
     metrics["grad_norm"] = optax.tree.norm(grads)
     return (params, opt_state, normalizer), metrics
 
-  def epoch(carry, key, rollout: losses.Rollout):
-    return jax.lax.scan(sgd_step, carry, shuffle_minibatches(rollout, key, cfg.num_minibatches))
+  def make_training_step(unroll_fn, gather_fn, minibatch_fn):
+    """One update from its three device-dependent parts: `unroll_fn` as `unroll`,
+    `gather_fn(rollout) -> rollout` (the whole batch for the normalizer and the minibatches),
+    `minibatch_fn(rollout, key) -> [M, ...] minibatches`."""
+    def training_step(ts: TrainingState, rs: RolloutState):
+      rng, k_unroll, k_sgd = jax.random.split(ts.rng, 3)
+      rollout, rs, stats = unroll_fn(ts.params["policy"], ts.normalizer, rs, k_unroll)
+      whole = gather_fn(rollout)
+      # The loss normalizes with the statistics the rollout used, so the first epoch's ratio is
+      # exactly 1; the new observations enter the statistics afterwards.
+      (params, opt_state, _), metrics = jax.lax.scan(
+          lambda c, k: jax.lax.scan(sgd_step, c, minibatch_fn(whole, k)),
+          (ts.params, ts.opt_state, ts.normalizer),
+          jax.random.split(k_sgd, cfg.num_updates_per_batch))
+      normalizer = ts.normalizer
+      if cfg.normalize_observations:
+        normalizer = {k: networks_lib.update_statistics(normalizer[k], whole.transitions.obs[k])
+                      for k in obs_keys}
+      metrics = jax.tree.map(jnp.mean, metrics)
+      metrics.update({f"episode/{k}": v for k, v in stats.items()})
+      metrics["rollout/reward"] = jnp.mean(rollout.transitions.reward)
+      ts = TrainingState(params=params, opt_state=opt_state, normalizer=normalizer,
+                         env_steps=ts.env_steps + cfg.steps_per_update,
+                         update_steps=ts.update_steps + 1, rng=rng)
+      return ts, rs, metrics
+    return training_step
 
-  @jax.jit
-  def training_step(ts: TrainingState, rs: RolloutState):
-    rng, k_unroll, k_sgd = jax.random.split(ts.rng, 3)
-    rollout, rs, stats = unroll(ts.params["policy"], ts.normalizer, rs, k_unroll)
-    # The loss normalizes with the statistics the rollout used, so the first epoch's ratio is
-    # exactly 1; the new observations enter the statistics afterwards.
-    (params, opt_state, _), metrics = jax.lax.scan(
-        lambda c, k: epoch(c, k, rollout), (ts.params, ts.opt_state, ts.normalizer),
-        jax.random.split(k_sgd, cfg.num_updates_per_batch))
-    normalizer = ts.normalizer
-    if cfg.normalize_observations:
-      normalizer = {k: networks_lib.update_statistics(normalizer[k], rollout.transitions.obs[k])
-                    for k in obs_keys}
-    metrics = jax.tree.map(jnp.mean, metrics)
-    metrics.update({f"episode/{k}": v for k, v in stats.items()})
-    metrics["rollout/reward"] = jnp.mean(rollout.transitions.reward)
-    ts = TrainingState(params=params, opt_state=opt_state, normalizer=normalizer,
-                       env_steps=ts.env_steps + cfg.steps_per_update,
-                       update_steps=ts.update_steps + 1, rng=rng)
-    return ts, rs, metrics
+  if num_shards == 1:
+    training_step = jax.jit(make_training_step(
+        unroll, lambda r: r, lambda r, k: shuffle_minibatches(r, k, cfg.num_minibatches)))
+    return PPO(nets, train_env, optimizer, init, reset, unroll, training_step)
+  return _data_parallel(PPO(nets, train_env, optimizer, init, reset, unroll, None), cfg,
+                        devices, make_training_step)
 
-  return PPO(nets, train_env, optimizer, init, reset, unroll, training_step)
+
+def _data_parallel(ppo: PPO, cfg: PPOConfig, devices: Sequence[Any],
+                   make_training_step: Callable) -> PPO:
+  """`ppo` over a 1-D mesh of `devices`: replicated `TrainingState`, env-sharded `RolloutState`."""
+  P = jax.sharding.PartitionSpec
+  mesh = jax.sharding.Mesh(np.asarray(devices), (ENV_AXIS,))
+  num_shards = len(devices)
+  local_envs = cfg.num_envs // num_shards
+  replicated = jax.sharding.NamedSharding(mesh, P())
+  by_env = P(ENV_AXIS)
+  shard_map = functools.partial(jax.shard_map, mesh=mesh)
+
+  def local_reset(keys):
+    return RolloutState(ppo.env.reset(keys), networks_lib.init_carry(cfg.network, (local_envs,)),
+                        jnp.ones((local_envs,)))
+
+  # The same (B, 2) keys as the single-device `reset`; device d resets envs [d b, (d + 1) b).
+  reset_jit = jax.jit(lambda key: shard_map(local_reset, in_specs=by_env, out_specs=by_env)(
+      jax.random.split(key, cfg.num_envs)))
+
+  def local_unroll(policy_params, normalizer, rs, key):
+    rollout, rs, stats = ppo.unroll(policy_params, normalizer, rs, key, ENV_AXIS)
+    return rollout, rs, jax.lax.psum(stats, ENV_AXIS)
+
+  rollout_spec = losses.Rollout(transitions=P(None, ENV_AXIS), initial_carry=by_env,
+                                bootstrap_obs=by_env)
+  unroll = shard_map(local_unroll, in_specs=(P(), P(), by_env, P()),
+                     out_specs=(rollout_spec, by_env, P()))
+
+  def gather(rollout):
+    # Once per update: every device holds the whole [T, B] rollout (B/N x the memory of its own).
+    return jax.lax.with_sharding_constraint(rollout, replicated)
+
+  def local_minibatches(whole, key):
+    return shard_of_minibatches(whole, key, cfg.num_minibatches, num_shards,
+                                jax.lax.axis_index(ENV_AXIS))
+
+  minibatches = shard_map(
+      local_minibatches, in_specs=(P(), P()),
+      out_specs=losses.Rollout(transitions=P(None, None, ENV_AXIS),
+                               initial_carry=P(None, ENV_AXIS), bootstrap_obs=P(None, ENV_AXIS)))
+  env_sharding = jax.sharding.NamedSharding(mesh, by_env)
+  training_step = jax.jit(make_training_step(unroll, gather, minibatches),
+                          in_shardings=(replicated, env_sharding),
+                          out_shardings=(replicated, env_sharding, replicated))
+
+  def place(ts: TrainingState) -> TrainingState:
+    """Replicates a host-side state (identical on every process) over the mesh."""
+    def put(x):
+      x = np.asarray(jax.device_get(x))
+      return jax.make_array_from_callback(x.shape, replicated, lambda index: x[index])
+    return jax.tree.map(put, ts)
+
+  # Eager init, as on one device (bit-identical initial params), then replicated.
+  return ppo._replace(init=lambda key: place(ppo.init(key)),
+                      reset=lambda key: reset_jit(np.asarray(key)), unroll=ppo.unroll,
+                      training_step=training_step, mesh=mesh, place=place)
 
 
 class EpisodeTracker:
@@ -413,13 +594,15 @@ def train(env, cfg: PPOConfig, *, initial_state: Optional[TrainingState] = None,
     initial_state: a restored `TrainingState` to continue from (envs are reset).
     progress_fn: called after every update with (env_steps, metrics of that update).
     checkpoint_fn: called with the state every `cfg.checkpoint_every` updates and at the end.
-    ppo: reuse a `make_ppo(env, cfg)` (saves a compile).
+    ppo: reuse a `make_ppo(env, cfg)` (saves a compile); pass `make_ppo(env, cfg, devices)` to
+      train data-parallel.
 
   Returns:
     `TrainResult`.
   """
   ppo = ppo or make_ppo(env, cfg)
-  ts = initial_state if initial_state is not None else ppo.init(jax.random.PRNGKey(cfg.seed))
+  ts = (ppo.place(initial_state) if initial_state is not None
+        else ppo.init(jax.random.PRNGKey(cfg.seed)))
   reset_key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), int(ts.update_steps))
   rs = ppo.reset(reset_key)
   tracker = EpisodeTracker()
