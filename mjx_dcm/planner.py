@@ -53,7 +53,8 @@ class PlannerState(NamedTuple):
     footstep_pos: (N + 2, 3) the swing foot's lift-off, the stance foot, then N footsteps ahead;
       row 2 is the current swing target (m).
     footstep_yaw: (N + 2,) their yaws (rad).
-    plan: `DcmPlan` of this cycle; times relative to `cycle_start`.
+    plan: `DcmPlan` of this cycle; its times start at the cycle's scheduled start, which is later
+      than `cycle_start` after an early touchdown (see `_plan_start`).
     blend_start: () start of the replan blend (s).
     blend_offset: (3,) DCM offset of the blend at its start (m).
     blend_rate: (3,) rate of that offset at its start (m/s).
@@ -163,10 +164,35 @@ def _blend(cfg, state: PlannerState, t):
   return offset, rate
 
 
+def _plan_at(cfg, plan: dcm_lib.DcmPlan, tau):
+  """(xi, xi_dot, v) of a plan at tau since its start; before it (tau < 0) the VRP rests on the
+  first waypoint and eq. (3) runs backwards from the plan's first boundary value."""
+  b = cfg.b
+  xi, xi_dot, vrp = dcm_lib.evaluate_plan(plan, b, tau)
+  hold_xi = plan.vrp[0] + jnp.exp(jnp.minimum(tau, 0.0) / b) * (plan.dcm[0] - plan.vrp[0])
+  before = tau < 0.0
+  xi = jnp.where(before, hold_xi, xi)
+  vrp = jnp.where(before, plan.vrp[0], vrp)
+  xi_dot = jnp.where(before, (hold_xi - plan.vrp[0]) / b, xi_dot)
+  return xi, xi_dot, vrp
+
+
+def _plan_start(state: PlannerState):
+  """Start time of the state's plan: its double support, `plan.durations[0]` before the single
+  support. After an early touchdown that is later than `cycle_start`, and until then the VRP
+  rests on the old stance foot, where eq. (3) continues the old single support exactly."""
+  return state.cycle_start + state.ds_duration - state.plan.durations[0]
+
+
+def _evaluate_plan(cfg, state: PlannerState, t):
+  """(xi, xi_dot, v) of the state's plan alone at time t."""
+  return _plan_at(cfg, state.plan, t - _plan_start(state))
+
+
 def _dcm_reference(cfg, state: PlannerState, t):
   """(xi, xi_dot, v) of the state's plan plus its blend at time t; eq. (2) holds for the sum."""
   b = cfg.b
-  xi, xi_dot, vrp = dcm_lib.evaluate_plan(state.plan, b, t - state.cycle_start)
+  xi, xi_dot, vrp = _evaluate_plan(cfg, state, t)
   offset, rate = _blend(cfg, state, t)
   # The blend is a DCM offset with its own VRP offset offset - b rate, so eq. (2) still holds.
   return xi + offset, xi_dot + rate, vrp + offset - b * rate
@@ -175,7 +201,7 @@ def _dcm_reference(cfg, state: PlannerState, t):
 def _with_blend(cfg, state: PlannerState, xi_target, vrp_target, t) -> PlannerState:
   """Sets a blend that makes the state's DCM and VRP equal the targets at time t."""
   b = cfg.b
-  xi, _, vrp = dcm_lib.evaluate_plan(state.plan, b, t - state.cycle_start)
+  xi, _, vrp = _evaluate_plan(cfg, state, t)
   d_xi = xi_target - xi
   d_vrp = vrp_target - vrp
   return state._replace(blend_start=t, blend_offset=d_xi, blend_rate=(d_xi - d_vrp) / b)
@@ -239,9 +265,13 @@ def init(cfg, foot_pos: jax.Array, foot_yaw: jax.Array, t=0.0, command=None,
   return _with_blend(cfg, state, com0, com0, t)
 
 
-def _replan(cfg, state: PlannerState, command: jax.Array, t_touchdown,
+def _replan(cfg, state: PlannerState, command: jax.Array, t_touchdown, t_scheduled,
             foot_pos: jax.Array | None = None) -> PlannerState:
-  """The state after the swing foot lands at `t_touchdown`.
+  """The state after the swing foot lands at `t_touchdown` (<= `t_scheduled`).
+
+  An early touchdown starts the double support at once but keeps the rhythm: the new plan's
+  double support starts at the scheduled time, and until then its VRP stays on the old stance
+  foot, as the old plan had it; so landing early shifts neither the DCM nor the VRP.
 
   The swing foot lands on its target plus the step adjustment, or where `foot_pos` (2, 3) says
   (then the stance foot, the new double support's start, is taken from it too). The preview
@@ -251,14 +281,15 @@ def _replan(cfg, state: PlannerState, command: jax.Array, t_touchdown,
   """
   pos, yaw = state.footstep_pos, state.footstep_yaw
   stance = (1 - state.stance_side).astype(jnp.int32)
-  ds_duration = jnp.asarray(cfg.double_support_duration, pos.dtype)
+  plan_ds = jnp.asarray(cfg.double_support_duration, pos.dtype)
+  ds_duration = plan_ds + (t_scheduled - t_touchdown)
 
   def plan_from(prev, landed):
     ahead_pos, ahead_yaw = plan_footsteps(cfg, landed, yaw[2], stance, command,
                                           cfg.n_preview_steps)
     footstep_pos = jnp.concatenate([prev[None], landed[None], ahead_pos])
     footstep_yaw = jnp.concatenate([yaw[1:3], ahead_yaw])
-    return footstep_pos, footstep_yaw, _make_plan(cfg, prev, footstep_pos, ds_duration)
+    return footstep_pos, footstep_yaw, _make_plan(cfg, prev, footstep_pos, plan_ds)
 
   prev, landed = pos[1], pos[2] + state.step_offset
   if foot_pos is not None:
@@ -269,8 +300,10 @@ def _replan(cfg, state: PlannerState, command: jax.Array, t_touchdown,
   footstep_pos, footstep_yaw, plan = plan_from(prev, landed)
   _, _, nominal = plan_from(pos[1], pos[2])
   # eq. (3) is linear in the waypoints: this is the new plan's change from the displacement.
-  d_xi = plan.dcm[0] - nominal.dcm[0]
-  d_vrp = plan.vrp[0] - nominal.vrp[0]
+  tau = t_touchdown - t_scheduled
+  xi_new, _, vrp_new = _plan_at(cfg, plan, tau)
+  xi_nominal, _, vrp_nominal = _plan_at(cfg, nominal, tau)
+  d_xi, d_vrp = xi_new - xi_nominal, vrp_new - vrp_nominal
   xi_old, _, vrp_old = _dcm_reference(cfg, state, t_touchdown)
   new = state._replace(
       cycle_start=t_touchdown, ds_duration=ds_duration, stance_side=stance,
@@ -387,7 +420,7 @@ def step(cfg, state: PlannerState, command: jax.Array, t, contact_events=None, d
            & (swing_progress >= cfg.touchdown_min_progress))
   touchdown = early | (t >= scheduled)
   # Both branches are computed; `where` keeps the shapes fixed under vmap.
-  replanned = _replan(cfg, state, command, jnp.minimum(t, scheduled), foot_pos)
+  replanned = _replan(cfg, state, command, jnp.minimum(t, scheduled), scheduled, foot_pos)
   state = jax.tree.map(lambda a, b: jnp.where(touchdown, a, b), replanned, state)
 
   b = cfg.b
