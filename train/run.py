@@ -13,6 +13,15 @@ Writes into DIR:
 `--set` takes any config field, dotted for nested ones: `--set unroll_length=16
 --set network.lstm_sizes=64,64 --set env_kwargs.beta=0.5`. With `--resume` the saved config is the
 base and the flags given on this command line override it (typically a larger --num-timesteps).
+
+Several GPUs (docs/multi_gpu.md): `--devices all` (or N) splits the --num-envs envs over that many
+local devices and averages the gradients; the result is the same as on one device up to float
+rounding. `--devices` is not part of the config: a run may resume on another device count.
+Several hosts: start the same command on every host with `--distributed`, which calls
+`jax.distributed.initialize()` first; it reads JAX_COORDINATOR_ADDRESS (host:port of process 0),
+JAX_NUM_PROCESSES and JAX_PROCESS_ID, or detects SLURM / Open MPI / Kubernetes clusters. Then
+--num-envs is the global batch over all processes x local devices, and only process 0 writes
+metrics, TensorBoard, config.json and the export (checkpoints are written by all, via orbax).
 """
 
 from __future__ import annotations
@@ -45,7 +54,15 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
   p.add_argument("--beta", type=float, default=None, help="randomization strength (env kwarg)")
   p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                  help="override any config field (repeatable)")
-  return p.parse_args(argv)
+  p.add_argument("--devices", default="1", metavar="all|N",
+                 help="local devices to train on, data-parallel (default 1)")
+  p.add_argument("--distributed", action="store_true",
+                 help="multi-host: call jax.distributed.initialize() (reads JAX_COORDINATOR_ADDRESS, "
+                      "JAX_NUM_PROCESSES, JAX_PROCESS_ID, or a SLURM/MPI cluster) before anything else")
+  args = p.parse_args(argv)
+  if args.devices.strip().lower() != "all" and not args.devices.strip().isdigit():
+    p.error(f"--devices expects 'all' or a positive integer, got {args.devices!r}")
+  return args
 
 
 def resolve_config(args: argparse.Namespace) -> ppo_lib.PPOConfig:
@@ -92,34 +109,49 @@ def _truncate_metrics(path: str, max_step: int) -> None:
 
 def main(argv: Optional[List[str]] = None) -> int:
   args = parse_args(argv)
+  if args.distributed:
+    # Must precede any use of a device; coordinator and rank come from the environment.
+    jax.distributed.initialize()
+  is_main = jax.process_index() == 0
   cfg = resolve_config(args)
+  try:
+    devices = ppo_lib.resolve_devices(args.devices)
+  except ValueError as e:
+    raise SystemExit(f"error: {e}") from None
   os.makedirs(args.out, exist_ok=True)
   config_dict = ppo_lib.config_to_dict(cfg)
-  with open(os.path.join(args.out, "config.json"), "w") as f:
-    json.dump(config_dict, f, indent=2)
+  if is_main:
+    with open(os.path.join(args.out, "config.json"), "w") as f:
+      json.dump(config_dict, f, indent=2)
 
   try:
     env = envs.make(cfg.robot, residual=cfg.residual, **cfg.env_kwargs)
   except KeyError as e:
     raise SystemExit(f"error: {e.args[0]}") from None
-  ppo = ppo_lib.make_ppo(env, cfg)
+  try:
+    ppo = ppo_lib.make_ppo(env, cfg, devices)
+  except ValueError as e:
+    raise SystemExit(f"error: {e}") from None
   initial_state = None
   metrics_path = os.path.join(args.out, "metrics.jsonl")
   if args.resume and checkpoint.latest_step(args.out) is not None:
     target = ppo.init(jax.random.PRNGKey(cfg.seed))
     initial_state, _ = checkpoint.restore(args.out, target)
     step = int(initial_state.env_steps)
-    _truncate_metrics(metrics_path, step)
+    if is_main:
+      _truncate_metrics(metrics_path, step)
     print(f"resumed from {args.out}/checkpoints/{step} "
           f"(update {int(initial_state.update_steps)})", flush=True)
-  elif os.path.exists(metrics_path):
+  elif is_main and os.path.exists(metrics_path):
     os.remove(metrics_path)
 
   from tensorboardX import SummaryWriter  # pylint: disable=g-import-not-at-top
-  writer = SummaryWriter(os.path.join(args.out, "tb"))
-  metrics_file = open(metrics_path, "a")
+  writer = SummaryWriter(os.path.join(args.out, "tb")) if is_main else None
+  metrics_file = open(metrics_path, "a") if is_main else None
 
   def progress(step: int, metrics: Dict[str, float]) -> None:
+    if not is_main:
+      return
     print(_format(metrics), flush=True)
     # NaN (no episode finished yet) is written as null, keeping each line strict JSON.
     finite = {k: (v if math.isfinite(v) else None) for k, v in metrics.items()}
@@ -132,15 +164,22 @@ def main(argv: Optional[List[str]] = None) -> int:
   def save(ts) -> None:
     checkpoint.save(args.out, ts, config_dict)
 
-  print(f"training {cfg.robot} with {cfg.method}: {cfg.num_envs} envs x {cfg.unroll_length} "
-        f"steps per update, to {cfg.num_timesteps:,} steps", flush=True)
+  if is_main:
+    where = (f" on {len(devices)} devices ({jax.process_count()} process(es) x "
+             f"{len(devices) // jax.process_count()}, {cfg.num_envs // len(devices)} envs each)"
+             if len(devices) > 1 else "")
+    print(f"training {cfg.robot} with {cfg.method}: {cfg.num_envs} envs x {cfg.unroll_length} "
+          f"steps per update, to {cfg.num_timesteps:,} steps{where}", flush=True)
   try:
     result = ppo_lib.train(env, cfg, initial_state=initial_state, progress_fn=progress,
                            checkpoint_fn=save, ppo=ppo)
   finally:
-    metrics_file.close()
-    writer.close()
+    if is_main:
+      metrics_file.close()
+      writer.close()
   ts = result.training_state
+  if not is_main:
+    return 0
   networks_lib.export_policy(
       os.path.join(args.out, "export"), ppo.networks, ts.params["policy"],
       ts.normalizer["state"], cfg.normalize_observations,
