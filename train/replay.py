@@ -159,12 +159,7 @@ class Replay:
     self.policy = policy
     self.env = env = env_lib.BipedEnv(robot, residual=policy.residual, beta=beta,
                                       episode_seconds=seconds, **env_overrides)
-    if policy.name == "learned":
-      n, nu = int(policy.config["observation_size"]), int(policy.config["action_size"])
-      if (n,) != env.observation_size["state"] or nu != env.action_size:
-        raise ReplayError(
-            f"the exported policy takes {n} observations and gives {nu} torques; {robot}'s env "
-            f"has {env.observation_size['state'][0]} and {env.action_size}")
+    self._check_sizes(policy)
     self.nominal = env.mj_model
     self._nominal_data = mujoco.MjData(self.nominal)
     self._spec = env.walker.spec
@@ -180,6 +175,32 @@ class Replay:
   @property
   def episode_length(self) -> int:
     return self._n_steps
+
+  def _check_sizes(self, policy: Policy):
+    if policy.name != "learned":
+      return
+    env = self.env
+    n, nu = int(policy.config["observation_size"]), int(policy.config["action_size"])
+    if (n,) != env.observation_size["state"] or nu != env.action_size:
+      raise ReplayError(
+          f"the exported policy takes {n} observations and gives {nu} torques; "
+          f"{env.robot_name}'s env has {env.observation_size['state'][0]} and {env.action_size}")
+
+  def with_policy(self, policy: Policy) -> "Replay":
+    """The same env and compiled pieces, acted on by another policy of the same kind.
+
+    Raises:
+      ReplayError: `policy` differs in residual mode or in needing the oracle.
+    """
+    if policy.residual != self.policy.residual or (policy.name == "oracle") != (
+        self.policy.name == "oracle"):
+      raise ReplayError(f"cannot swap the {self.policy.name} policy for {policy.name}: build a "
+                        "new Replay")
+    self._check_sizes(policy)
+    other = copy.copy(self)
+    other.policy = policy
+    other._nominal_data = mujoco.MjData(self.nominal)
+    return other
 
   # Jitted pieces: the env's own functions, key for key -------------------------------------
   def _reset_head_fn(self, key):
@@ -290,7 +311,7 @@ class Replay:
     mu = params.pair_friction[:, 0]
     t = jnp.zeros((), jnp.float32)
     out = self._tick(planner, dyn_true, dyn_base, command, t, k_step, mu, qpos_n, qvel_n,
-                     d.qpos, d.qvel, zeros, zeros, zeros, True)
+                     d.qpos, d.qvel, zeros, zeros, zeros, np.bool_(True))
     ep = Episode(model=m, data=d, info={"last_torque": zeros}, obs=out["obs"])
     self._apply_tick(ep, out, rng, command, t, mu)
     if self.policy.name == "learned":
@@ -333,8 +354,8 @@ class Replay:
       if i + 1 == n_before:
         q_obs, v_obs = d.qpos.copy(), d.qvel.copy()
     # C MuJoCo resets a diverging state to qpos0 (with a warning); the env sees NaNs instead.
-    finite = (d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number == bad_before
-              and np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel)))
+    finite = np.bool_(d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number == bad_before
+                      and np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel)))
     rng, k_step, t, command, qpos_n, qvel_n = self._step_head(info["rng"], q_obs, v_obs,
                                                               info["time"], info["command"])
     dyn_true = self._dynamics(m, d)
@@ -416,10 +437,7 @@ def replay(robot: str, policy: str = "base", beta: float = 1.0, seconds: float =
     raise ReplayError(f"the exported policy was trained on {exported_robot!r}, not {robot!r}")
   if video:
     _check_video_writer()
-  try:
-    rep = Replay(robot, pol, beta, seconds, **env_overrides)
-  except KeyError as e:
-    raise ReplayError(f"unknown robot {robot!r}: {e}") from None
+  rep = Replay(robot, pol, beta, seconds, **env_overrides)  # unknown robot: ValueError
   keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
   t0 = time.perf_counter()
   logs = []
