@@ -83,7 +83,7 @@ def main() -> None:
   p.add_argument("--out", default=None, help="also write the table (markdown) here")
   args = p.parse_args()
   if args.distributed:
-    jax.distributed.initialize()
+    ppo_lib.initialize_distributed()
   overrides = dict(item.split("=", 1) for item in args.set)
   available = jax.local_device_count()
   counts = [int(c) for c in args.counts.split(",") if c.strip()]

@@ -31,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import os
 import time
 from typing import Any, Callable, Dict, Mapping, NamedTuple, Optional, Sequence, Union
 
@@ -354,6 +355,21 @@ def resolve_devices(spec: Union[int, str] = 1) -> list:
   for d in jax.devices():
     by_process.setdefault(d.process_index, []).append(d)
   return [d for p in sorted(by_process) for d in sorted(by_process[p], key=lambda d: d.id)[:n]]
+
+
+def initialize_distributed() -> None:
+  """Multi-host start: `jax.distributed.initialize()`, before any device is used.
+
+  jax 0.10 itself reads only JAX_COORDINATOR_ADDRESS ("host:port" of process 0; also
+  JAX_COORDINATOR_PORT, JAX_LOCAL_DEVICE_IDS) and otherwise auto-detects SLURM, Open MPI
+  (mpirun), Kubernetes and Cloud TPU. On a bare cluster set JAX_NUM_PROCESSES and JAX_PROCESS_ID
+  as well: this function passes them on (as `num_processes` / `process_id`).
+  """
+  kwargs = {}
+  for var, arg in (("JAX_NUM_PROCESSES", "num_processes"), ("JAX_PROCESS_ID", "process_id")):
+    if os.environ.get(var, "").strip():
+      kwargs[arg] = int(os.environ[var])
+  jax.distributed.initialize(**kwargs)
 
 
 def _action_noise(key: jax.Array, shape, axis_name: Optional[str]) -> jax.Array:

@@ -18,8 +18,9 @@ Several GPUs (docs/multi_gpu.md): `--devices all` (or N) splits the --num-envs e
 local devices and averages the gradients; the result is the same as on one device up to float
 rounding. `--devices` is not part of the config: a run may resume on another device count.
 Several hosts: start the same command on every host with `--distributed`, which calls
-`jax.distributed.initialize()` first; it reads JAX_COORDINATOR_ADDRESS (host:port of process 0),
-JAX_NUM_PROCESSES and JAX_PROCESS_ID, or detects SLURM / Open MPI / Kubernetes clusters. Then
+`jax.distributed.initialize()` first (`ppo.initialize_distributed`): it reads
+JAX_COORDINATOR_ADDRESS (host:port of process 0), JAX_NUM_PROCESSES and JAX_PROCESS_ID, or
+detects SLURM / Open MPI / Kubernetes clusters. Then
 --num-envs is the global batch over all processes x local devices, and only process 0 writes
 metrics, TensorBoard, config.json and the export (checkpoints are written by all, via orbax).
 """
@@ -57,8 +58,8 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
   p.add_argument("--devices", default="1", metavar="all|N",
                  help="local devices to train on, data-parallel (default 1)")
   p.add_argument("--distributed", action="store_true",
-                 help="multi-host: call jax.distributed.initialize() (reads JAX_COORDINATOR_ADDRESS, "
-                      "JAX_NUM_PROCESSES, JAX_PROCESS_ID, or a SLURM/MPI cluster) before anything else")
+                 help="multi-host: call jax.distributed.initialize() first (JAX_COORDINATOR_ADDRESS, "
+                      "JAX_NUM_PROCESSES, JAX_PROCESS_ID, or SLURM/MPI auto-detection)")
   args = p.parse_args(argv)
   if args.devices.strip().lower() != "all" and not args.devices.strip().isdigit():
     p.error(f"--devices expects 'all' or a positive integer, got {args.devices!r}")
@@ -111,7 +112,7 @@ def main(argv: Optional[List[str]] = None) -> int:
   args = parse_args(argv)
   if args.distributed:
     # Must precede any use of a device; coordinator and rank come from the environment.
-    jax.distributed.initialize()
+    ppo_lib.initialize_distributed()
   is_main = jax.process_index() == 0
   cfg = resolve_config(args)
   try:
