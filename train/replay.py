@@ -136,7 +136,7 @@ class Episode:
   model: mujoco.MjModel
   data: mujoco.MjData
   info: dict
-  obs: np.ndarray
+  obs: jax.Array
   carry: Any = None
   steps: int = 0
   done: bool = False
@@ -237,7 +237,25 @@ class Replay:
 
   def _tick_fn(self, planner, dyn_true, dyn_base, command, t, k_step, mu, qpos_n, qvel_n, qpos,
                qvel, tau, tau_prev, oracle_prev, finite, with_oracle):
-    """`BipedEnv._finish` from the planner on: references, τ_b, α, delay, τ*, errors, obs."""
+    """`BipedEnv._finish` from the planner on: references, τ_b, α, delay, τ*, errors, obs.
+
+    Args:
+      planner: `mjx_dcm.PlannerState` after the last tick.
+      dyn_true: `Dynamics` of the true model M′ at the true state (`from_mujoco`).
+      dyn_base: `Dynamics` of the nominal model at the noisy, delayed state.
+      command: (3,) command; t: () time of this tick (s); k_step: key of α and Δt_delay.
+      mu: (npair,) true floor friction (the oracle's); qpos_n, qvel_n: (nq,), (nv,) noisy state.
+      qpos, qvel: (nq,), (nv,) true state; tau, tau_prev: (nu,) torques applied in this step and
+        the one before; oracle_prev: (nu,) τ* of the last tick; finite: () bool, the C state is
+        sound.
+      with_oracle: also solve the oracle's QP (static).
+
+    Returns:
+      A dict of jax arrays: planner, base_torque, oracle_torque (zeros without the oracle),
+      alpha, delay, obs (obs_size,) = the actor's obs["state"], terminated, dcm_error (),
+      foot_error (2,), return_no_torque (), fallback (of the QP whose torque is applied next),
+      planner_command (3,).
+    """
     env = self.env
     with jax.default_matmul_precision("highest"):
       planner, refs = env.walker.plan(planner, dyn_true, command, t)
@@ -410,6 +428,7 @@ def to_log(rows: List[dict]) -> W.Log:
 
 
 def _check_video_writer():
+  """Raises ReplayError unless `wbc_jax.walk._write_video` has a library to write with."""
   for mod in ("mediapy", "imageio"):
     try:
       __import__(mod)
