@@ -1,0 +1,43 @@
+"""The premise of the env issue: oracle walks under full randomization, base does not, and MBC
+degrades with β (the paper's Tables II and IV, scripted rows). Runs `train.evaluate` per row.
+
+    python benchmarks/premise.py [--robots kangaroo,h1_2,bruce] [--episodes 10] [--out table.md]
+"""
+
+import argparse
+import json
+
+from train import evaluate
+
+
+def main():
+  ap = argparse.ArgumentParser()
+  ap.add_argument("--robots", default="kangaroo,h1_2,bruce")
+  ap.add_argument("--episodes", type=int, default=10)
+  ap.add_argument("--mbc-robot", default="kangaroo")
+  ap.add_argument("--mbc-betas", default="0.1,0.3,0.5,0.7")
+  ap.add_argument("--seed", type=int, default=0)
+  ap.add_argument("--out")
+  ap.add_argument("--jsonl")
+  args = ap.parse_args()
+  rows = [(r, p, 1.0) for r in args.robots.split(",") for p in ("oracle", "base")]
+  rows += [(args.mbc_robot, "mbc", float(b)) for b in args.mbc_betas.split(",") if b]
+  lines = ["| robot | policy | beta | success % | DCM cm | foot cm | return | wall s |",
+           "|---|---|---|---|---|---|---|---|"]
+  for robot, policy, beta in rows:
+    r = evaluate.evaluate(robot, policy, beta, args.episodes, args.seed)
+    if args.jsonl:
+      with open(args.jsonl, "a") as f:
+        f.write(json.dumps(r) + "\n")
+    d, f_ = r["dcm_tracking_cm"], r["foot_tracking_cm"]
+    lines.append(f"| {robot} | {policy} | {beta} | {r['success_rate']:.0f} | {d[0]:.2f} ± {d[1]:.2f} | "
+                 f"{f_[0]:.2f} ± {f_[1]:.2f} | {r['return']:.0f} | {r['wall_time_s']} |")
+    print(lines[-1], flush=True)
+    if args.out:
+      with open(args.out, "w") as f:
+        f.write(f"{args.episodes} episodes of 5 s per row, seed {args.seed}, CPU (MJX).\n\n"
+                + "\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+  main()
