@@ -386,5 +386,11 @@ def _quat_to_mat(q):
       [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
+# Training defaults for the bipeds: 10 s episodes (2000 control steps), rewards of Table III
+# (up to ~31 per step) scaled towards O(1) for the critic, and a residual that starts small
+# (std = e^-3.5 ≈ 3% of each torque limit) so that early exploration does not topple the base.
+PPO_DEFAULTS = {"episode_length": EnvConfig().episode_length, "reward_scaling": 0.05,
+                "network.init_log_std": -3.5}
+
 for _name in ("kangaroo", "h1_2", "bruce"):
-  envs.register(_name, lambda _n=_name, **kw: BipedEnv(_n, **kw))
+  envs.register(_name, lambda _n=_name, **kw: BipedEnv(_n, **kw), ppo_defaults=PPO_DEFAULTS)

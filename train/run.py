@@ -87,7 +87,8 @@ def resolve_config(args: argparse.Namespace) -> ppo_lib.PPOConfig:
     if args.method is not None and args.method != cfg.method:
       raise SystemExit(f"--method {args.method} differs from the saved run's {cfg.method}")
     return ppo_lib.with_overrides(cfg, overrides)
-  return ppo_lib.make_config(args.method or "bor", **overrides)
+  # The env's recommended settings, then the user's flags on top.
+  return ppo_lib.make_config(args.method or "bor", **{**envs.ppo_defaults(args.robot), **overrides})
 
 
 def _format(m: Dict[str, float]) -> str:

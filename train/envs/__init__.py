@@ -42,9 +42,24 @@ _HOOK_MODULES = ("train.env",)
 _hooks_loaded = False
 
 
-def register(name: str, factory: Callable[..., Any]) -> None:
-  """Registers `factory(**kwargs) -> env` under `name` (replacing any earlier one)."""
+_PPO_DEFAULTS: Dict[str, Dict[str, Any]] = {}
+
+
+def register(name: str, factory: Callable[..., Any],
+             ppo_defaults: Dict[str, Any] | None = None) -> None:
+  """Registers `factory(**kwargs) -> env` under `name` (replacing any earlier one).
+
+  `ppo_defaults` are `PPOConfig` overrides (dotted keys allowed) that suit this env, applied by
+  `train.run` under the user's own flags (e.g. the episode length of a 10 s episode).
+  """
   _REGISTRY[name] = factory
+  _PPO_DEFAULTS[name] = dict(ppo_defaults or {})
+
+
+def ppo_defaults(name: str) -> Dict[str, Any]:
+  """The env's recommended `PPOConfig` overrides ({} for unknown names)."""
+  _load_hooks()
+  return dict(_PPO_DEFAULTS.get(name, {}))
 
 
 def _load_hooks() -> list:
