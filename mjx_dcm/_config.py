@@ -50,6 +50,9 @@ class PlannerConfig:
       when `step` is given a measured DCM.
     max_step_adjustment: (sagittal, lateral) limits of that shift (m), >= 0. `None`: half the
       stance width on both axes.
+    step_adjustment_omega: natural frequency (rad/s) of the critically damped filter through
+      which the swing trajectory follows the shift, so that it stays smooth when the shift jumps.
+      `None`: 10 / single_support_duration (95 % settled within half a swing).
   """
 
   com_height: float
@@ -68,6 +71,7 @@ class PlannerConfig:
   touchdown_min_progress: float = 0.5
   step_adjustment: tuple[float, float] = (0.0, 0.0)
   max_step_adjustment: tuple[float, float] | None = None
+  step_adjustment_omega: float | None = None
 
   def __post_init__(self):
     # Normalise sequences to tuples of floats so the config stays hashable.
@@ -78,6 +82,10 @@ class PlannerConfig:
       object.__setattr__(self, "max_step_adjustment", (0.5 * float(self.stance_width),) * 2)
     object.__setattr__(self, "max_step_adjustment",
                        tuple(float(k) for k in self.max_step_adjustment))
+    if self.step_adjustment_omega is None:
+      t_ss = float(self.single_support_duration)
+      # A bad duration is reported by `_validate`.
+      object.__setattr__(self, "step_adjustment_omega", 10.0 / t_ss if t_ss > 0 else math.nan)
     if self.start_double_support_duration is None:
       object.__setattr__(self, "start_double_support_duration", self.step_duration)
     if self.blend_duration is None:
@@ -119,6 +127,9 @@ class PlannerConfig:
     if not isinstance(self.n_preview_steps, (int, np.integer)) or self.n_preview_steps < 4:
       raise PlannerConfigError(
           f"n_preview_steps must be an integer >= 4, got {self.n_preview_steps!r}")
+    if finite("step_adjustment_omega") <= 0.0:
+      raise PlannerConfigError(
+          f"step_adjustment_omega must be > 0 rad/s, got {self.step_adjustment_omega!r}")
     for name in ("step_adjustment", "max_step_adjustment"):
       v = getattr(self, name)
       if len(v) != 2 or not all(math.isfinite(k) and k >= 0.0 for k in v):
@@ -189,12 +200,16 @@ class PlannerConfig:
     """A copy with some fields changed (validated again).
 
     `start_double_support_duration` and `blend_duration` that were derived from the step
-    duration (left at `None`) follow a change of the support durations, and a
-    `max_step_adjustment` derived from the stance width follows a change of it.
+    duration (left at `None`) follow a change of the support durations, and so do a
+    `max_step_adjustment` and a `step_adjustment_omega` derived from the stance width and the
+    single support.
     """
     if "stance_width" in changes and "max_step_adjustment" not in changes:
       if self.max_step_adjustment == (0.5 * self.stance_width,) * 2:
         changes["max_step_adjustment"] = None
+    if "single_support_duration" in changes and "step_adjustment_omega" not in changes:
+      if self.step_adjustment_omega == 10.0 / self.single_support_duration:
+        changes["step_adjustment_omega"] = None
     if {"single_support_duration", "double_support_duration"} & set(changes):
       for name in ("start_double_support_duration", "blend_duration"):
         if name not in changes and getattr(self, name) == self.step_duration:

@@ -64,6 +64,10 @@ class PlannerState(NamedTuple):
     n_steps: () int32, touchdowns so far.
     step_offset: (3,) step adjustment of the swing target (and the preview) at `time`, zero in
       double support (m); `footstep_pos` holds the nominal footsteps.
+    swing_offset: (3,) the shift the swing trajectory retargets by: `step_offset` through a
+      critically damped filter (`step_adjustment_omega`), so that the swing foot's position and
+      velocity stay continuous when the step adjustment jumps (a push) (m).
+    swing_offset_rate: (3,) its rate (m/s).
   """
 
   time: jax.Array
@@ -81,6 +85,8 @@ class PlannerState(NamedTuple):
   command: jax.Array
   n_steps: jax.Array
   step_offset: jax.Array
+  swing_offset: jax.Array
+  swing_offset_rate: jax.Array
 
 
 class References(NamedTuple):
@@ -260,7 +266,8 @@ def init(cfg, foot_pos: jax.Array, foot_yaw: jax.Array, t=0.0, command=None,
       time=t, cycle_start=t, ds_duration=ds_duration, stance_side=stance,
       footstep_pos=footstep_pos, footstep_yaw=footstep_yaw, plan=plan, blend_start=t,
       blend_offset=zeros3, blend_rate=zeros3, com=com0, dcm=com0, command=command,
-      n_steps=jnp.zeros((), jnp.int32), step_offset=zeros3)
+      n_steps=jnp.zeros((), jnp.int32), step_offset=zeros3, swing_offset=zeros3,
+      swing_offset_rate=zeros3)
   # Standing at rest: xi = x = v at the start.
   return _with_blend(cfg, state, com0, com0, t)
 
@@ -291,7 +298,7 @@ def _replan(cfg, state: PlannerState, command: jax.Array, t_touchdown, t_schedul
     footstep_yaw = jnp.concatenate([yaw[1:3], ahead_yaw])
     return footstep_pos, footstep_yaw, _make_plan(cfg, prev, footstep_pos, plan_ds)
 
-  prev, landed = pos[1], pos[2] + state.step_offset
+  prev, landed = pos[1], pos[2] + state.swing_offset  # where the swing trajectory ends
   if foot_pos is not None:
     foot_pos = jnp.asarray(foot_pos, pos.dtype)
     # Flat floor: the heights stay the planned ones, contact detection has a tolerance.
@@ -308,7 +315,9 @@ def _replan(cfg, state: PlannerState, command: jax.Array, t_touchdown, t_schedul
   new = state._replace(
       cycle_start=t_touchdown, ds_duration=ds_duration, stance_side=stance,
       footstep_pos=footstep_pos, footstep_yaw=footstep_yaw, plan=plan, command=command,
-      n_steps=state.n_steps + 1, step_offset=jnp.zeros_like(state.step_offset))
+      n_steps=state.n_steps + 1, step_offset=jnp.zeros_like(state.step_offset),
+      swing_offset=jnp.zeros_like(state.step_offset),
+      swing_offset_rate=jnp.zeros_like(state.step_offset))
   return _with_blend(cfg, new, xi_old + d_xi, vrp_old + d_vrp, t_touchdown)
 
 
@@ -354,8 +363,8 @@ def step_adjustment(cfg, state: PlannerState, dcm_error: jax.Array, t) -> jax.Ar
   return jnp.where(in_single_support, jnp.concatenate([shift, jnp.zeros((1,), dtype)]), 0.0)
 
 
-def _foot_references(cfg, state: PlannerState, t):
-  """Feet pose, rates and the contact schedule at time t."""
+def _foot_references(cfg, state: PlannerState, t, swing_offset_acc):
+  """Feet pose, rates and the contact schedule at time t (`swing_offset_acc`: (3,) m/s^2)."""
   dtype = state.footstep_pos.dtype
   t_ss = cfg.single_support_duration
   tau = t - state.cycle_start
@@ -365,10 +374,11 @@ def _foot_references(cfg, state: PlannerState, t):
   phase_progress = jnp.where(double_support, jnp.clip(tau / state.ds_duration, 0.0, 1.0),
                              swing_progress)
   pos, yaw = state.footstep_pos, state.footstep_yaw
-  # A step adjustment retargets the polynomial from lift-off; it moves the foot by the shift
-  # times q(s), so position and velocity stay continuous while the shift does.
+  # A step adjustment retargets the polynomial from lift-off to a moving end point: the filtered
+  # shift, which is C1, so the swing foot's position and velocity are continuous.
   s_pos, s_vel, s_acc, s_yaw, s_yaw_rate, s_yaw_acc = swing_trajectory(
-      pos[0], pos[2] + state.step_offset, yaw[0], yaw[2], cfg.swing_height, t_ss, tau_swing)
+      pos[0], pos[2] + state.swing_offset, yaw[0], yaw[2], cfg.swing_height, t_ss, tau_swing,
+      end_vel=state.swing_offset_rate, end_acc=swing_offset_acc)
 
   is_stance = jnp.arange(2) == state.stance_side  # (2,), the single-support foot
   zeros3 = jnp.zeros((3,), dtype)
@@ -382,6 +392,22 @@ def _foot_references(cfg, state: PlannerState, t):
       double_support=double_support, phase_progress=phase_progress.astype(dtype),
       swing_progress=swing_progress.astype(dtype),
       time_to_touchdown=state.cycle_start + state.ds_duration + t_ss - t)
+
+
+def _filter_swing_offset(cfg, state: PlannerState, h):
+  """Advances the critically damped filter y'' = -2 w y' - w^2 (y - u) of the swing target's
+  shift towards u = `step_offset` by h seconds, exactly for a u held over h.
+
+  Returns (state, (3,) the filtered shift's acceleration).
+  """
+  w = cfg.step_adjustment_omega
+  y0 = state.swing_offset - state.step_offset
+  r0 = state.swing_offset_rate
+  decay = jnp.exp(-w * h)
+  y = (y0 + (r0 + w * y0) * h) * decay
+  r = (r0 - w * (r0 + w * y0) * h) * decay
+  state = state._replace(swing_offset=state.step_offset + y, swing_offset_rate=r)
+  return state, -2.0 * w * r - w * w * y
 
 
 def step(cfg, state: PlannerState, command: jax.Array, t, contact_events=None, dcm=None,
@@ -429,10 +455,11 @@ def step(cfg, state: PlannerState, command: jax.Array, t, contact_events=None, d
     state = state._replace(step_offset=step_adjustment(
         cfg, state, jnp.asarray(dcm, dtype) - xi, t))
   h = jnp.maximum(t - state.time, 0.0)
+  state, swing_offset_acc = _filter_swing_offset(cfg, state, h)
   com = dcm_lib.com_update(state.com, state.dcm, xi, h, b)
   com_vel = (xi - com) / b
   com_acc = (xi_dot - com_vel) / b
-  feet = _foot_references(cfg, state, t)
+  feet = _foot_references(cfg, state, t, swing_offset_acc)
   state = state._replace(time=t, com=com, dcm=xi)
   refs = References(
       dcm=xi, dcm_dot=xi_dot, vrp=vrp, com=com, com_vel=com_vel, com_acc=com_acc,

@@ -60,7 +60,7 @@ def wrap_angle(a: jax.Array) -> jax.Array:
 
 
 def swing_trajectory(start_pos: jax.Array, end_pos: jax.Array, start_yaw, end_yaw, apex_height,
-                     duration, tau):
+                     duration, tau, end_vel=None, end_acc=None):
   """Swing-foot pose, velocity and acceleration from lift-off to touchdown.
 
   The position is a sixth-order polynomial (one per axis) with zero velocity and acceleration at
@@ -69,12 +69,16 @@ def swing_trajectory(start_pos: jax.Array, end_pos: jax.Array, start_yaw, end_ya
   same path parameter q(s) as x and y (so the yaw rate is zero at both ends); the difference is
   taken the short way round.
 
+  The end point may move (a step adjustment): with its rate and acceleration given, the returned
+  velocity and acceleration are the exact time derivatives of p0 + (p1(t) - p0) q(s) + lift r(s).
+
   Args:
     start_pos, end_pos: (3,) lift-off and touchdown positions (m).
     start_yaw, end_yaw: scalar yaw at lift-off and touchdown (rad).
     apex_height: apex above the lift-off/touchdown line at mid-swing (m).
     duration: swing (single-support) duration (s).
     tau: time since lift-off (s), clipped to [0, duration].
+    end_vel, end_acc: optional (3,) rate (m/s) and acceleration (m/s^2) of `end_pos`.
 
   Returns:
     pos, vel, acc: (3,) foot position (m), velocity (m/s), acceleration (m/s^2).
@@ -84,6 +88,11 @@ def swing_trajectory(start_pos: jax.Array, end_pos: jax.Array, start_yaw, end_ya
   pos, vel, acc = sixth_order(start_pos, end_pos, mid, duration, tau)
   s = jnp.clip(tau / duration, 0.0, 1.0)
   q, dq, ddq = _blend(s)
+  if end_vel is not None:
+    vel = vel + end_vel * q
+    acc = acc + 2.0 * end_vel * dq / duration
+  if end_acc is not None:
+    acc = acc + end_acc * q
   dyaw = wrap_angle(end_yaw - start_yaw)
   yaw = start_yaw + dyaw * q
   yaw_rate = dyaw * dq / duration

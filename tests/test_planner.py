@@ -680,3 +680,194 @@ def test_side_steps_keep_the_feet_apart(vy_sign):
     np.testing.assert_allclose((ys[-1] - ys[0]) / (6 * cfg.step_duration), vy, rtol=0.2)
     # Each foot's lateral stride over two steps is exactly 2 vy T.
     np.testing.assert_allclose(np.diff(ys[1::2]), 2 * vy * cfg.step_duration, atol=1e-6)
+
+
+def test_early_touchdown_keeps_the_dcm_plan():
+  """A touchdown shortly before the schedule loads the foot at once but keeps the rhythm: the DCM
+  and VRP references are those of the scheduled touchdown (no replan mismatch to blend out)."""
+  _, cfg = _robot_cfg("bruce")
+  cmds = _constant([0.1, 0.05, 0.0], 2.0)
+  cfg, _, t, r_plain = _run("bruce", cmds)
+  td = np.flatnonzero(r_plain.touchdown)
+  events = np.zeros((len(cmds), 2), bool)
+  for i in td:  # every foot reports contact 2 ticks early
+    events[i - 2, int(r_plain.stance_side[i])] = True
+  *_, r = _run("bruce", cmds, contact_events=events)
+  np.testing.assert_array_equal(np.flatnonzero(r.touchdown), td - 2)
+  # Only the preview horizon's small mismatch remains, blended from 2 ticks earlier.
+  np.testing.assert_allclose(r.dcm, r_plain.dcm, atol=1e-4)
+  np.testing.assert_allclose(r.vrp, r_plain.vrp, atol=1e-4)
+  early = np.zeros(len(cmds), bool)
+  for i in td:
+    early[i - 2:i] = True
+  np.testing.assert_array_equal(r.in_stance[early], 1.0)  # loaded from the contact on
+  np.testing.assert_array_equal(r.in_stance[~early], r_plain.in_stance[~early])
+
+
+# Step adjustment (DCM feedback through the footsteps) -----------------------------------------
+@functools.lru_cache(maxsize=None)
+def _jit_step(cfg):
+  return jax.jit(functools.partial(mjx_dcm.step, cfg))
+
+
+def test_step_adjustment_defaults_follow_the_foot_type():
+  for name, want in (("bruce", (0.0, 1.0)), ("kangaroo", (0.0, 0.0)), ("h1_2", (0.0, 0.0))):
+    _, cfg = _robot_cfg(name)
+    assert cfg.step_adjustment == want
+    assert cfg.max_step_adjustment == pytest.approx((0.5 * cfg.stance_width,) * 2)
+  robot, _ = _robot_cfg("bruce")
+  with pytest.raises(mjx_dcm.PlannerConfigError, match="step_adjustment"):
+    mjx_dcm.PlannerConfig.from_robot(robot, step_adjustment=(0.0, -1.0))
+
+
+def test_measured_state_on_the_plan_changes_nothing():
+  """Feeding back a measured DCM and feet that equal the references gives the open-loop plan."""
+  _, cfg = _robot_cfg("bruce")
+  cmds = _piecewise([((0.15, 0.0, 0.3), 1.5), ((0.0, -0.1, 0.0), 1.5)])
+  cfg, state, t, r0 = _run("bruce", cmds)
+  _, r1 = jax.jit(functools.partial(mjx_dcm.rollout, cfg))(
+      state, jnp.asarray(cmds), jnp.asarray(t), jnp.zeros((len(t), 2), bool),
+      jnp.asarray(r0.dcm), jnp.asarray(r0.foot_pos))
+  assert r0.touchdown.sum() >= 8
+  for name, a, b in zip(r0._fields, r0, r1):
+    np.testing.assert_allclose(np.asarray(b), a, atol=1e-5, err_msg=name)
+
+
+def test_step_adjustment_shifts_the_footsteps_by_the_projected_error():
+  """In single support the swing target and the preview move by
+  clip(K e exp(t_touchdown / b) / (1 - alpha)) in the stance foot's frame; none in double
+  support."""
+  _, cfg = _robot_cfg("bruce")
+  cmds = _constant([0.1, 0.0, 0.3], 1.5)
+  cfg, state, t, r0 = _run("bruce", cmds)
+  td = np.flatnonzero(r0.touchdown)
+  k_ss = td[1] + int(round((cfg.double_support_duration + 0.3 * cfg.single_support_duration) / DT))
+  k_ds = td[1] + 2
+  s, _ = _jit_rollout(cfg)(state, jnp.asarray(cmds[:k_ss]), jnp.asarray(t[:k_ss]),
+                           jnp.zeros((k_ss, 2), bool))  # state before tick k_ss
+  yaw = float(r0.footstep_yaw[k_ss, 1])
+  c, sn = np.cos(yaw), np.sin(yaw)
+  rot = np.array([[c, -sn], [sn, c]])
+  e_foot = np.array([0.01, 0.004])  # sagittal, lateral
+  e = np.concatenate([rot @ e_foot, [0.002]])
+  _, r = _jit_step(cfg)(s, cmds[k_ss], t[k_ss], None, jnp.asarray(r0.dcm[k_ss] + e, jnp.float32))
+  alpha = float(mjx_dcm.dcm_coefficients(cfg.double_support_duration, cfg.b, 0.0)[0])
+  lateral = e_foot[1] * np.exp(float(r0.time_to_touchdown[k_ss]) / cfg.b) / (1.0 - alpha)
+  assert 0.005 < lateral < cfg.max_step_adjustment[1]
+  want = np.concatenate([rot @ np.array([0.0, lateral]), [0.0]])  # no sagittal gain
+  shift = np.asarray(r.footsteps) - r0.footsteps[k_ss]
+  np.testing.assert_allclose(shift[:2], 0.0, atol=1e-6)  # lift-off and stance stay
+  np.testing.assert_allclose(shift[2:], np.broadcast_to(want, shift[2:].shape), atol=1e-5)
+  np.testing.assert_allclose(r.dcm, r0.dcm[k_ss], atol=1e-6)  # the DCM plan is not touched
+  # A large error is clipped to the limit.
+  _, r = _jit_step(cfg)(s, cmds[k_ss], t[k_ss], None, jnp.asarray(r0.dcm[k_ss] + 10 * e))
+  shift = np.asarray(r.footsteps[2] - r0.footsteps[k_ss, 2])
+  np.testing.assert_allclose(rot.T @ shift[:2], [0.0, cfg.max_step_adjustment[1]], atol=1e-6)
+  # Double support: no shift.
+  s, _ = _jit_rollout(cfg)(state, jnp.asarray(cmds[:k_ds]), jnp.asarray(t[:k_ds]),
+                           jnp.zeros((k_ds, 2), bool))
+  _, r = _jit_step(cfg)(s, cmds[k_ds], t[k_ds], None, jnp.asarray(r0.dcm[k_ds] + e))
+  assert bool(r.double_support)
+  np.testing.assert_allclose(r.footsteps, r0.footsteps[k_ds], atol=1e-6)
+
+
+def _line_foot_walk(cfg, seconds, push_time, push):
+  """A line-foot LIPM walking on the planner with a lateral push: the DCM obeys eq. (2) exactly,
+  with the VRP of eq. (4) (K_xi = cfg.k_xi) except across the stance foot in single support, where
+  it stays on the foot. The measured feet are the last tick's references (perfect tracking).
+
+  Returns (lateral DCM error per tick (T,), References over T, traces of the jitted step).
+  """
+  robot = robots.load("bruce")
+  feet, yaws = mjx_dcm.standing_feet(robot)
+  traces = []
+
+  def counted(*args):
+    traces.append(1)
+    return mjx_dcm.step(cfg, *args)
+
+  step = jax.jit(counted)
+  state = _jit_init(cfg)(jnp.asarray(feet, jnp.float32), jnp.asarray(yaws, jnp.float32), 0.0)
+  b, k = cfg.b, np.asarray(cfg.k_xi)
+  xi = np.asarray(state.dcm, np.float64)
+  feet_meas = np.asarray(feet, np.float32)
+  cmd = jnp.array([0.1, 0.0, 0.0], jnp.float32)
+  errors, refs = [], []
+  for i in range(1, int(round(seconds / DT)) + 1):
+    t = i * DT
+    if abs(t - push_time) < 0.5 * DT:
+      xi = xi + push
+    state, r = step(state, cmd, jnp.float32(t), None, jnp.asarray(xi, jnp.float32),
+                    jnp.asarray(feet_meas))
+    r = jax.tree.map(np.asarray, r)
+    e = xi - r.dcm
+    v = r.vrp + (1.0 + b * k) * e
+    if not r.double_support:  # a line foot along x: no CoP authority across it
+      yaw = r.foot_yaw[r.stance_side]
+      lat = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
+      v = v - lat * np.dot(v - r.foot_pos[r.stance_side], lat)
+    xi = v + np.exp(DT / b) * (xi - v)  # eq. (2) over one tick, VRP held
+    errors.append(e[1])
+    refs.append(r)
+    feet_meas = r.foot_pos
+  return np.array(errors), jax.tree.map(lambda *a: np.stack(a), *refs), traces
+
+
+def test_step_adjustment_balances_a_line_foot():
+  """Across a line foot a DCM error grows as exp(t / b) in single support; without steps it
+  diverges, with step adjustment it is gone a few steps after a push. The swing foot retargets
+  without jumps in position or velocity, lands on the shifted target, and the plan after
+  touchdown starts near the measured DCM. One trace for the whole run."""
+  _, cfg = _robot_cfg("bruce")
+  push = np.array([0.0, 0.02, 0.0])
+  e_off, *_ = _line_foot_walk(cfg.replace(step_adjustment=(0.0, 0.0)), 2.5, 1.0, push)
+  e, r, traces = _line_foot_walk(cfg, 2.5, 1.0, push)
+  e_free, r_free, _ = _line_foot_walk(cfg, 2.5, 10.0, push)  # no push
+  assert np.abs(e_off[-1]) > 0.2
+  t = DT * np.arange(1, len(e) + 1)
+  # The push grows until the next touchdown (at most exp(T_ss / b) = 3.8 times), then is gone:
+  # what remains is the error of holding the VRP over each tick, reset at every touchdown.
+  assert np.abs(e).max() < 3.0 * push[1]
+  assert np.abs(e_free).max() < 0.01
+  assert np.abs(e - e_free)[t > 2.0].max() < 1e-3
+  assert len(traces) == 1
+  # The swing foot: continuous, its velocity reference the derivative of its position.
+  ss = ~r.double_support
+  swing = 1 - r.stance_side
+  rows = np.arange(len(t))
+  p, v = r.foot_pos[rows, swing], r.foot_vel[rows, swing]
+  same = ss[1:] & ss[:-1] & (swing[1:] == swing[:-1])
+  fd = (np.diff(p, axis=0) / DT - 0.5 * (v[1:] + v[:-1]))[same]
+  assert np.abs(fd).max() < 5e-3
+  # No jumps: per tick, position and velocity change about as much as in the nominal swing.
+  for name in ("foot_pos", "foot_vel"):
+    nominal = np.abs(np.diff(getattr(r_free, name), axis=0)).max()
+    assert np.abs(np.diff(getattr(r, name), axis=0)).max() < 1.5 * nominal, name
+  # Landing where it was sent, and the new plan is consistent with the DCM.
+  td = np.flatnonzero(r.touchdown)
+  for i in td:
+    np.testing.assert_allclose(r.footsteps[i, 1], r.footsteps[i - 1, 2], atol=2e-3)
+  i = td[t[td] > 1.0][0]  # the first touchdown after the push steps out along it
+  assert r.footsteps[i, 1, 1] - r_free.footsteps[i, 1, 1] > 0.02
+  assert np.abs(e[i - 1]) > 0.02 and np.abs(e[i]) < 0.1 * np.abs(e[i - 1])
+
+
+def test_step_adjustment_under_vmap_equals_loop():
+  _, cfg = _robot_cfg("bruce")
+  cmds = _constant([0.1, 0.0, 0.2], CHUNK * DT)
+  cfg, state, t, r0 = _run("bruce", cmds)
+  rng = np.random.default_rng(3)
+  offsets = rng.normal(scale=0.01, size=(8, 1, 3)).astype(np.float32)
+  dcm = jnp.asarray(r0.dcm[None] + offsets)  # (8, T, 3)
+  feet = jnp.broadcast_to(jnp.asarray(r0.foot_pos), (8,) + r0.foot_pos.shape)
+  events = jnp.zeros((len(t), 2), bool)
+  roll = jax.jit(functools.partial(mjx_dcm.rollout, cfg))
+  batched = jax.jit(jax.vmap(functools.partial(mjx_dcm.rollout, cfg),
+                             in_axes=(None, None, None, None, 0, 0)))
+  _, rb = batched(state, jnp.asarray(cmds), jnp.asarray(t), events, dcm, feet)
+  assert float(jnp.abs(rb.footsteps[:, :, 2] - r0.footsteps[None, :, 2]).max()) > 1e-3
+  for i in range(8):
+    _, ri = roll(state, jnp.asarray(cmds), jnp.asarray(t), events, dcm[i], feet[i])
+    np.testing.assert_allclose(rb.footsteps[i], ri.footsteps, atol=1e-5)
+    np.testing.assert_allclose(rb.foot_pos[i], ri.foot_pos, atol=1e-5)
+    np.testing.assert_allclose(rb.dcm[i], ri.dcm, atol=1e-5)
