@@ -3,6 +3,7 @@ policies, and refuses bad checkpoints with a clear message."""
 
 import json
 import os
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -143,16 +144,9 @@ def test_bad_policy_directory_is_a_clear_error(base_replay, tmp_path, capsys):
   assert "trained on 'bruce'" in fails("--policy", good)
 
 
-def test_video_without_a_writer_is_a_clear_error(capsys):
-  try:
-    import mediapy  # noqa: F401
-    pytest.skip("mediapy is installed")
-  except ImportError:
-    pass
-  try:
-    import imageio  # noqa: F401
-    pytest.skip("imageio is installed")
-  except ImportError:
-    pass
+def test_video_without_a_writer_is_a_clear_error(capsys, monkeypatch):
+  # Hide both writer libraries, installed or not.
+  for mod in ("mediapy", "imageio", "imageio.v2"):
+    monkeypatch.setitem(sys.modules, mod, None)
   rc = RP.main(["--policy", "base", "--robot", ROBOT, "--seconds", "0.1", "--video", "x.mp4"])
   assert rc == 2 and "--video needs mediapy or imageio" in capsys.readouterr().err
