@@ -189,6 +189,23 @@ class BipedEnv:
     tau, diag = C.control(dyn, W.task_references(refs), self.walker.wbc_cfg, mu)
     return tau, diag
 
+  def _base_and_oracle(self, k_noise, k_step, params, data, dyn_true, refs, q_obs, v_obs):
+    """Next tick's base torque, the next α and delay, the oracle torque, and both views' errors.
+
+    Base: nominal model, the noisy state (q_obs, v_obs) seen Δt_delay before the tick. Oracle:
+    true model and state at the tick (`dyn_true`), divided by the next step's efficiency α.
+    """
+    qpos_n, qvel_n = R.noisy_state(k_noise, q_obs, v_obs, self.randomization)
+    dyn_base = self._dynamics(self.mjx_model, data, qpos_n, qvel_n)
+    tau_b, diag_b = self._controller(dyn_base, refs, None)
+    alpha, delay = R.sample_step(k_step, self.randomization)
+    tau_o, diag_o = self._controller(dyn_true, refs, params.pair_friction[:, 0])
+    tau_star = jnp.clip(tau_o / alpha, -self._tau_max, self._tau_max)
+    e_dcm_b, e_foot_b, _ = self._errors(dyn_base, refs)
+    e_dcm, e_foot, e_rot = self._errors(dyn_true, refs)
+    return (qpos_n, qvel_n, tau_b, diag_b, alpha, delay, tau_star, diag_o, e_dcm_b, e_foot_b,
+            e_dcm, e_foot, e_rot)
+
   def _sample_command(self, rng):
     return jax.random.uniform(rng, (3,), minval=self._cmd_lo, maxval=self._cmd_hi)
 
@@ -230,14 +247,9 @@ class BipedEnv:
     planner = self.walker.init(dyn_true, 0.0)
     command = self._sample_command(k_cmd)
     planner, refs = self.walker.plan(planner, dyn_true, command, 0.0)
-    qpos_n, qvel_n = R.noisy_state(k_noise, data.qpos, data.qvel, self.randomization)
-    dyn_base = self._dynamics(self.mjx_model, data, qpos_n, qvel_n)
-    tau_b, diag_b = self._controller(dyn_base, refs, None)
-    alpha, delay = R.sample_step(k_step, self.randomization)
-    tau_o, diag_o = self._controller(dyn_true, refs, params.pair_friction[:, 0])
-    tau_star = jnp.clip(tau_o / alpha, -self._tau_max, self._tau_max)
-    e_dcm_b, e_foot_b, _ = self._errors(dyn_base, refs)
-    e_dcm, e_foot, _ = self._errors(dyn_true, refs)
+    (qpos_n, qvel_n, tau_b, diag_b, alpha, delay, tau_star, diag_o, e_dcm_b, e_foot_b, e_dcm,
+     e_foot, _) = self._base_and_oracle(k_noise, k_step, params, data, dyn_true, refs, data.qpos,
+                                        data.qvel)
     zeros = jnp.zeros_like(tau_b)
     obs = self._obs(qpos_n, qvel_n, tau_b, zeros, e_dcm_b, e_foot_b, data, tau_star, e_dcm,
                     e_foot)
@@ -334,17 +346,9 @@ class BipedEnv:
     dyn_true = self._dynamics(model, data, data.qpos, data.qvel)
     planner, refs = self.walker.plan(info["planner"], dyn_true, command, t)
 
-    # Base: nominal model, the noisy state seen Δt_delay before this tick.
-    qpos_n, qvel_n = R.noisy_state(k_noise, q_obs, v_obs, self.randomization)
-    dyn_base = self._dynamics(self.mjx_model, data, qpos_n, qvel_n)
-    tau_b, diag_b = self._controller(dyn_base, refs, None)
-    # Oracle: true model, true state at the tick, efficiency compensated.
-    alpha, delay = R.sample_step(k_step, self.randomization)
-    tau_o, diag_o = self._controller(dyn_true, refs, params.pair_friction[:, 0])
-    tau_star = jnp.clip(tau_o / alpha, -self._tau_max, self._tau_max)
-
-    e_dcm_b, e_foot_b, _ = self._errors(dyn_base, refs)
-    e_dcm, e_foot, e_rot = self._errors(dyn_true, refs)
+    (qpos_n, qvel_n, tau_b, diag_b, alpha, delay, tau_star, diag_o, e_dcm_b, e_foot_b, e_dcm,
+     e_foot, e_rot) = self._base_and_oracle(k_noise, k_step, params, data, dyn_true, refs, q_obs,
+                                            v_obs)
     finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
     terminated = termination(self.config, e_dcm, data.qpos[2], finite, self._fall_z)
     # A non-finite state must not leak: the episode ends here, on a clean standing state.
