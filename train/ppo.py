@@ -292,8 +292,15 @@ def shuffle_minibatches(rollout: losses.Rollout, key: jax.Array,
   num_envs = rollout.transitions.reward.shape[1]
   perm = jax.random.permutation(key, num_envs)
 
+  return _take_minibatches(rollout, perm, num_minibatches)
+
+
+def _take_minibatches(rollout: losses.Rollout, env_index: jax.Array,
+                      num_minibatches: int) -> losses.Rollout:
+  """Envs `env_index` (in that order) split into M minibatches along the env axis."""
+
   def split_envs(x, axis):
-    x = jnp.take(x, perm, axis=axis)
+    x = jnp.take(x, env_index, axis=axis)
     x = jnp.reshape(x, x.shape[:axis] + (num_minibatches, -1) + x.shape[axis + 1:])
     return jnp.moveaxis(x, axis, 0)
 
@@ -323,15 +330,7 @@ def shard_of_minibatches(rollout: losses.Rollout, key: jax.Array, num_minibatche
   mine = jnp.reshape(perm, (num_minibatches, num_shards, -1))[:, shard_index]
   mine = jnp.reshape(mine, (-1,))
 
-  def split_envs(x, axis):
-    x = jnp.take(x, mine, axis=axis)
-    x = jnp.reshape(x, x.shape[:axis] + (num_minibatches, -1) + x.shape[axis + 1:])
-    return jnp.moveaxis(x, axis, 0)
-
-  return losses.Rollout(
-      transitions=jax.tree.map(lambda x: split_envs(x, 1), rollout.transitions),
-      initial_carry=jax.tree.map(lambda x: split_envs(x, 0), rollout.initial_carry),
-      bootstrap_obs=jax.tree.map(lambda x: split_envs(x, 0), rollout.bootstrap_obs))
+  return _take_minibatches(rollout, mine, num_minibatches)
 
 
 ENV_AXIS = "envs"  # mesh axis name of data-parallel training
