@@ -20,12 +20,10 @@ import time
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
 import robots
 from wbc_jax import controller as C
-from wbc_jax import dynamics as D
 from wbc_jax import walk as W
 
 
@@ -33,27 +31,14 @@ def sample_states(robot_name: str, n: int, seconds: float = 10.0, seed: int = 0)
   """(dyn_batch, ref_batch) of n control ticks of a walk (numpy float64, leading axis n)."""
   robot = robots.load(robot_name)
   ctl = W.WalkingController.for_robot(robot)
-  m = robot.mj_model
-  d = mujoco.MjData(m)
-  mujoco.mj_resetDataKeyframe(m, d, 0)
-  step = jax.jit(ctl.step)
-  D.forward_mujoco(m, d)
-  ps = jax.jit(ctl.init)(D.from_mujoco(m, d, ctl.spec))
   schedule = W.parse_commands("0.2,0,0;3:0.1,0.05,0.2;6:0,0,0;8:0.2,-0.05,-0.2")
   dyns, refs = [], []
-  n_ctrl = int(seconds / (W.SIM_DT * W.SUBSTEPS))
-  for k in range(n_ctrl):
-    t = k * W.SIM_DT * W.SUBSTEPS
-    D.forward_mujoco(m, d)
-    dyn = D.from_mujoco(m, d, ctl.spec)
-    ps, tau, _, r = step(ps, dyn, jnp.asarray(W.command_at(schedule, t), jnp.float32), t)
+
+  def record(dyn, r):
     dyns.append(dyn)
     refs.append(jax.tree.map(np.asarray, W.task_references(r)))
-    d.ctrl[:] = np.asarray(tau)
-    for _ in range(W.SUBSTEPS):
-      mujoco.mj_step(m, d)
-    if W.fell(robot, d.qpos):
-      break
+
+  W.run_mujoco(robot, ctl, schedule, seconds, on_tick=record)
   rng = np.random.default_rng(seed)
   idx = rng.choice(len(dyns), size=n, replace=len(dyns) < n)
   stack = lambda xs: jax.tree.map(lambda *a: np.stack(a), *[xs[i] for i in idx])

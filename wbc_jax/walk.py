@@ -138,8 +138,12 @@ def fell(robot, qpos) -> bool:
   return (not np.all(np.isfinite(qpos))) or qpos[2] < 0.6 * robot.home_qpos[2]
 
 
-def run_mujoco(robot, ctl: WalkingController, schedule, seconds, frames=None, fps=30):
-  """Steps C MuJoCo with the jitted controller. Returns (Log, fell, survived_s)."""
+def run_mujoco(robot, ctl: WalkingController, schedule, seconds, frames=None, fps=30,
+               on_tick=None):
+  """Steps C MuJoCo with the jitted controller. Returns (Log, fell, survived_s).
+
+  `on_tick(dyn, refs)`, if given, sees each tick's dynamics pytree and planner references.
+  """
   m = robot.mj_model
   d = mujoco.MjData(m)
   mujoco.mj_resetDataKeyframe(m, d, 0)
@@ -155,6 +159,8 @@ def run_mujoco(robot, ctl: WalkingController, schedule, seconds, frames=None, fp
     dyn = D.from_mujoco(m, d, ctl.spec)
     cmd = command_at(schedule, t)
     ps, tau, diag, refs = step(ps, dyn, jnp.asarray(cmd, jnp.float32), t)
+    if on_tick is not None:
+      on_tick(dyn, refs)
     d.ctrl[:] = np.asarray(tau)
     rows.append((t, float(diag.dcm_error), np.asarray(diag.foot_error), d.qpos[:3].copy(),
                  _yaw_of_quat(d.qpos[3:7]), np.asarray(ps.command), bool(diag.fallback),
