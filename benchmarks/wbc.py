@@ -1,21 +1,26 @@
 """Whole-body QP: accuracy on states sampled from walking, batched throughput, single-solve latency.
 
     python benchmarks/wbc.py --robots kangaroo,h1_2,bruce --batches 1024,4096,16384 \
-        --states 1000 [--iterations 20] [--out table.md]
+        --states 1000 [--iterations 20] [--solver qpax,dense,pallas] [--out table.md]
 
 For each robot it
   1. walks 10 s in C MuJoCo with the controller and samples `--states` control ticks
      (dynamics + references),
-  2. solves each sampled QP in float32 (the production path) and in float64, and reports the
+  2. solves each sampled QP in float32 (the production path) with each `--solver`, and in float64
+     with qpax (the reference, `--ref-iterations` steps, default the same budget), and reports the
      torque error |τ32 − τ64|∞ / |τ64|∞ (max, p99, mean), with PIQP in float64 on a subset,
-  3. times `jit(vmap(control))` at each batch size (states tiled to the batch), steady state only
-     (compile time reported apart), as QPs per second,
+  3. times `jit(vmap(control))` at each batch size (states tiled to the batch) for each solver,
+     steady state only (compile time reported apart), as QPs per second,
   4. times one solve at batch 1 (the CPU latency), next to PIQP on the same QP.
+
+Solvers (`wbc_jax.qp.solve`): "qpax" (default), "dense" (`wbc_jax.dense_ip` in XLA) and "pallas"
+(`wbc_jax.dense_ip` as one fused Pallas kernel; interpreted, and so slow, off a GPU).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import jax
@@ -24,6 +29,7 @@ import numpy as np
 
 import robots
 from wbc_jax import controller as C
+from wbc_jax import qp as qplib
 from wbc_jax import walk as W
 
 
@@ -49,14 +55,14 @@ def _cast(tree, dtype):
   return jax.tree.map(lambda x: jnp.asarray(x, dtype), tree)
 
 
-def accuracy(cfg, dyn, ref, piqp_subset=50):
-  ctl = jax.jit(jax.vmap(lambda d, r: C.control(d, r, cfg)))
-  tau32, diag32 = ctl(_cast(dyn, jnp.float32), _cast(ref, jnp.float32))
+def reference64(cfg, dyn, ref, piqp_subset=50):
+  """qpax float64 torques (the reference), its fallbacks, and PIQP's worst deviation from them."""
+  cfg64 = dataclasses.replace(cfg, qp_solver="qpax")
   with jax.enable_x64(True):
-    cfg64 = cfg
     tau64, diag64 = jax.jit(jax.vmap(lambda d, r: C.control(d, r, cfg64)))(
         _cast(dyn, jnp.float64), _cast(ref, jnp.float64))
     tau64 = np.asarray(tau64)
+    fallback64 = np.asarray(diag64.fallback)
     build = jax.jit(lambda d, r: C.build_qp(d, r, cfg64)[0])
     piqp_err = []
     try:
@@ -66,17 +72,23 @@ def accuracy(cfg, dyn, ref, piqp_subset=50):
         ri = jax.tree.map(lambda a: jnp.asarray(a[i], jnp.float64), ref)
         x = _piqp(build(di, ri))
         t_p = np.asarray(C.torques_from_solution(di, cfg64, jnp.asarray(x)))
-        if not bool(diag64.fallback[i]):
+        if not bool(fallback64[i]):
           piqp_err.append(np.abs(t_p - tau64[i]).max() / max(np.abs(tau64[i]).max(), 1e-9))
     except ImportError:
       pass
+  return tau64, fallback64, float(max(piqp_err)) if piqp_err else float("nan")
+
+
+def accuracy(cfg, dyn, ref, tau64, fallback64):
+  """Relative torque error of the float32 controller (with `cfg.qp_solver`) against `tau64`."""
+  ctl = jax.jit(jax.vmap(lambda d, r: C.control(d, r, cfg)))
+  tau32, diag32 = ctl(_cast(dyn, jnp.float32), _cast(ref, jnp.float32))
   tau32 = np.asarray(tau32)
-  ok = ~np.asarray(diag64.fallback) & ~np.asarray(diag32.fallback)
+  ok = ~fallback64 & ~np.asarray(diag32.fallback)
   rel = np.abs(tau32 - tau64).max(axis=1) / np.maximum(np.abs(tau64).max(axis=1), 1e-9)
   rel = rel[ok]
   return dict(n=int(ok.sum()), fallback32=int(np.asarray(diag32.fallback).sum()),
-              max=float(rel.max()), p99=float(np.percentile(rel, 99)), mean=float(rel.mean()),
-              piqp_vs_qpax64_max=float(max(piqp_err)) if piqp_err else float("nan"))
+              max=float(rel.max()), p99=float(np.percentile(rel, 99)), mean=float(rel.mean()))
 
 
 def _piqp(problem):
@@ -137,40 +149,55 @@ def main():
   ap.add_argument("--robots", default="kangaroo,h1_2,bruce")
   ap.add_argument("--batches", default="1,1024,4096")
   ap.add_argument("--states", type=int, default=1000)
-  ap.add_argument("--iterations", type=int, default=None, help="override the qpax budget")
+  ap.add_argument("--iterations", type=int, default=None, help="override the solver budget")
+  ap.add_argument("--ref-iterations", type=int, default=None,
+                  help="budget of the float64 qpax reference (default: the same as the solvers')")
+  ap.add_argument("--solver", default="qpax",
+                  help="comma list of QP solvers to compare: qpax, dense, pallas")
   ap.add_argument("--repeats", type=int, default=10)
   ap.add_argument("--no-piqp", action="store_true")
   ap.add_argument("--out")
   args = ap.parse_args()
+  solvers = args.solver.split(",")
+  for solver in solvers:
+    if solver not in qplib.SOLVERS:
+      ap.error(f"unknown solver {solver!r}; expected one of {qplib.SOLVERS}")
+  batches = [int(x) for x in args.batches.split(",") if x]  # "" : accuracy only
   dev = jax.devices()[0]
   lines = [f"Device: {dev.device_kind} ({dev.platform}); jax {jax.__version__}", "",
-           "| robot | n vars | iters | batch | compile s | step ms | QPs/s |",
-           "|---|---|---|---|---|---|---|"]
-  acc_lines = ["| robot | states | f32 fallbacks | max rel err | p99 | mean | PIQP vs qpax f64 |",
-               "|---|---|---|---|---|---|---|"]
-  lat_lines = ["| robot | qpax f32 batch-1 ms | PIQP ms (setup+solve) |", "|---|---|---|"]
+           "| robot | solver | n vars | iters | batch | compile s | step ms | QPs/s |",
+           "|---|---|---|---|---|---|---|---|"]
+  acc_lines = ["| robot | solver | iters | ref iters | states | f32 fallbacks | max rel err | p99 | "
+               "mean | PIQP vs qpax f64 |", "|---|---|---|---|---|---|---|---|---|---|"]
+  lat_lines = ["| robot | solver | f32 batch-1 ms | PIQP ms (setup+solve) |", "|---|---|---|---|"]
   for name in args.robots.split(","):
     robot, cfg, dyn, ref = sample_states(name, args.states)
     if args.iterations:
-      cfg = C.WBCConfig.for_robot(robot, iterations=args.iterations)
+      cfg = dataclasses.replace(cfg, iterations=args.iterations)
+    ref_cfg = dataclasses.replace(cfg, iterations=args.ref_iterations or cfg.iterations)
     nvars = robot.nv + 3 * robot.contact_site_ids.size
-    a = accuracy(cfg, dyn, ref, piqp_subset=0 if args.no_piqp else 50)
-    acc_lines.append(f"| {name} | {a['n']} | {a['fallback32']} | {a['max']:.2e} | {a['p99']:.2e} | "
-                     f"{a['mean']:.2e} | {a['piqp_vs_qpax64_max']:.2e} |")
-    print(acc_lines[-1], flush=True)
-    for b in [int(x) for x in args.batches.split(",")]:
-      c, dt, qps = throughput(cfg, dyn, ref, b, args.repeats)
-      lines.append(f"| {name} | {nvars} | {cfg.iterations} | {b} | {c:.1f} | {1e3 * dt:.3f} | "
-                   f"{qps:,.0f} |")
-      print(lines[-1], flush=True)
-      if b == 1:
-        lat = 1e3 * dt
-    if not args.no_piqp:
-      lat_lines.append(f"| {name} | {lat:.3f} | {1e3 * piqp_latency(cfg, dyn, ref):.3f} |"
-                       if 1 in [int(x) for x in args.batches.split(",")] else
-                       f"| {name} | - | {1e3 * piqp_latency(cfg, dyn, ref):.3f} |")
-  text = "\n".join(lines + ["", "Torque error of float32 against float64 (states from walking):", ""]
-                   + acc_lines + ["", "Single-solve latency:", ""] + lat_lines)
+    tau64, fallback64, piqp_err = reference64(ref_cfg, dyn, ref,
+                                              piqp_subset=0 if args.no_piqp else 50)
+    piqp_ms = None if args.no_piqp else 1e3 * piqp_latency(cfg, dyn, ref)
+    for solver in solvers:
+      scfg = dataclasses.replace(cfg, qp_solver=solver)
+      a = accuracy(scfg, dyn, ref, tau64, fallback64)
+      acc_lines.append(f"| {name} | {solver} | {cfg.iterations} | {ref_cfg.iterations} | {a['n']} | "
+                       f"{a['fallback32']} | {a['max']:.2e} | {a['p99']:.2e} | {a['mean']:.2e} | "
+                       f"{piqp_err:.2e} |")
+      print(acc_lines[-1], flush=True)
+      lat = None
+      for b in batches:
+        c, dt, qps = throughput(scfg, dyn, ref, b, args.repeats)
+        lines.append(f"| {name} | {solver} | {nvars} | {cfg.iterations} | {b} | {c:.1f} | "
+                     f"{1e3 * dt:.3f} | {qps:,.0f} |")
+        print(lines[-1], flush=True)
+        if b == 1:
+          lat = 1e3 * dt
+      lat_lines.append(f"| {name} | {solver} | {'-' if lat is None else f'{lat:.3f}'} | "
+                       f"{'-' if piqp_ms is None else f'{piqp_ms:.3f}'} |")
+  text = "\n".join(lines + ["", "Torque error of float32 against float64 qpax (states from walking):",
+                            ""] + acc_lines + ["", "Single-solve latency:", ""] + lat_lines)
   print(text)
   if args.out:
     with open(args.out, "w") as f:

@@ -66,7 +66,8 @@ class WBCConfig:
   mu: float = 1.0  # nominal friction coefficient (the caller may pass the model's)
   f_min: float = 0.01  # per stance contact point, as a share of the robot's weight
   f_max: float = 1.5  # per stance contact point, as a share of the robot's weight
-  iterations: int = 20  # fixed qpax budget (see `wbc_jax.qp.solve`)
+  iterations: int = 20  # fixed interior point budget (see `wbc_jax.qp.solve`)
+  qp_solver: str = "qpax"  # "qpax", "dense" or "pallas" (see `wbc_jax.qp.solve`)
   eq_tol: float = 1e-3  # accepted equality residual (share of the weight)
   ineq_tol: float = 1e-2  # accepted constraint violation (share of weight / of torque limit)
   fallback_omega: float = 15.0
@@ -92,6 +93,8 @@ class WBCConfig:
       raise ValueError(f"com_height must be positive, got {cfg.com_height}")
     if cfg.iterations < 1:
       raise ValueError("iterations must be >= 1")
+    if cfg.qp_solver not in qplib.SOLVERS:
+      raise ValueError(f"qp_solver must be one of {qplib.SOLVERS}, got {cfg.qp_solver!r}")
     return cfg
 
   @property
@@ -268,7 +271,7 @@ def _control(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
   """
   dtype = dyn.M.dtype
   problem, aux = build_qp(dyn, ref, cfg, mu)
-  sol = qplib.solve(problem, cfg.iterations)
+  sol = qplib.solve(problem, cfg.iterations, cfg.qp_solver)
   nv = dyn.qvel.shape[0]
   nc = 2 * cfg.n_contacts_per_foot
   act = jnp.array(cfg.actuated_dofs)

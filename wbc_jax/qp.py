@@ -22,6 +22,9 @@ A swing foot keeps its rows with zero-force bounds, so shapes never change under
 
 Cost: Σ_i w_i ‖A_i x − b_i‖² + regularization, built from `Objective`s (mink style: each task
 returns its Hessian and gradient, `build_qp` stacks them).
+
+Solvers (`solve`): qpax's explicit PDIP (default), or `wbc_jax.dense_ip`'s fused fixed-iteration
+Mehrotra solver with sweep-operator inverses, in XLA ("dense") or as one Pallas kernel ("pallas").
 """
 
 from __future__ import annotations
@@ -31,6 +34,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import qpax
+
+from wbc_jax import dense_ip
+
+SOLVERS = ("qpax", "dense", "pallas")
 
 
 class Objective(NamedTuple):
@@ -137,14 +144,34 @@ class Solution(NamedTuple):
   finite: jax.Array  # () bool
 
 
-def solve(qp: QP, iterations: int) -> Solution:
-  """Solves `qp` with qpax's primal-dual interior point for exactly `iterations` steps.
+def solve(qp: QP, iterations: int, solver: str = "qpax") -> Solution:
+  """Solves `qp` with a primal-dual interior point for exactly `iterations` steps.
 
-  qpax's `converged` flag is not used: in float32 it is almost never set at this size even when the
+  The convergence flag is not used: in float32 qpax's is almost never set at this size even when the
   solution is accurate, so the budget is fixed (a tolerance of 0 never stops the loop early) and the
   solve is judged by its residuals instead. Under `vmap` all lanes then do the same work.
+
+  Args:
+    qp: one QP (unbatched; `vmap` this function for a batch).
+    iterations: fixed number of interior point steps.
+    solver: "qpax" (`qpax.solve_qp`, Cholesky-based), "dense" (`dense_ip.solve`: the same
+      Mehrotra iteration with explicit sweep inverses, in XLA) or "pallas" (`dense_ip.solve_pallas`:
+      that iteration as one fused Pallas Triton kernel). "pallas" is for batched solves: under
+      `vmap` Pallas turns the batch into the kernel's grid (one launch, one QP per program); alone
+      it runs one program. Off a GPU it runs in Pallas' interpret mode.
+
+  Raises:
+    ValueError: for an unknown `solver`.
   """
-  x, *_ = qpax.solve_qp(qp.Q, qp.q, qp.A, qp.b, qp.G, qp.h, solver_tol=0.0, max_iter=iterations)
+  if solver == "qpax":
+    x, *_ = qpax.solve_qp(qp.Q, qp.q, qp.A, qp.b, qp.G, qp.h, solver_tol=0.0,
+                          max_iter=iterations)
+  elif solver == "dense":
+    x = dense_ip.solve(*qp, iterations).x
+  elif solver == "pallas":
+    x = dense_ip.solve_pallas(*qp, iterations).x
+  else:
+    raise ValueError(f"unknown QP solver {solver!r}; expected one of {SOLVERS}")
   eq = jnp.max(jnp.abs(qp.A @ x - qp.b))
   ineq = jnp.max(jnp.maximum(qp.G @ x - qp.h, 0.0))
   return Solution(x, eq, ineq, jnp.all(jnp.isfinite(x)))

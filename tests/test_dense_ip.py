@@ -1,0 +1,203 @@
+"""The fused dense interior point (`wbc_jax.dense_ip`): sweep inverse, padding, float32 accuracy
+against float64 qpax on random and on whole-body QPs, the Pallas kernel (interpret mode), and the
+controller's fallback on non-finite or infeasible problems."""
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import qpax
+
+import robots
+from wbc_jax import controller as C
+from wbc_jax import dense_ip as D
+from wbc_jax import qp as qplib
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_wbc import _cast, _standing  # noqa: E402
+
+SIZES = [(42, 6, 72), (28, 6, 44)]  # (n, m, p) of h1_2/kangaroo and of bruce
+
+
+def _random_qp(n, m, p, rng):
+  """Strictly convex, strictly feasible, with some inequalities active at the optimum."""
+  L = rng.normal(size=(n, n))
+  Q = L @ L.T / n + 0.1 * np.eye(n)
+  q = rng.normal(size=n)
+  x0 = rng.normal(size=n)
+  A = rng.normal(size=(m, n))
+  G = rng.normal(size=(p, n))
+  return Q, q, A, A @ x0, G, G @ x0 + rng.uniform(0.0, 1.0, size=p)
+
+
+def _batch(n, m, p, count, seed=0):
+  rng = np.random.default_rng(seed)
+  return [np.stack(a) for a in zip(*[_random_qp(n, m, p, rng) for _ in range(count)])]
+
+
+def _qpax64(batch, iterations=40):
+  with jax.enable_x64(True):
+    args = [jnp.asarray(a, jnp.float64) for a in batch]
+    x = jax.vmap(lambda *a: qpax.solve_qp(*a, solver_tol=0.0, max_iter=iterations)[0])(*args)
+    return np.asarray(x)
+
+
+def _rel(x, ref):
+  return np.max(np.abs(x - ref), axis=-1) / np.max(np.abs(ref), axis=-1)
+
+
+_dense = jax.jit(D.solve_batched, static_argnames=("iterations", "backend", "interpret", "sizes"))
+
+
+def test_sweep_inverse_matches_numpy():
+  rng = np.random.default_rng(1)
+  with jax.enable_x64(True):
+    for K, n in [(16, 6), (32, 28), (64, 42), (64, 64)]:
+      X = rng.normal(size=(n, n))
+      S = X @ X.T + 0.1 * np.eye(n)
+      padded = np.eye(K)
+      padded[:n, :n] = S
+      inv = np.asarray(jax.jit(D.sweep_inverse, static_argnums=1)(jnp.asarray(padded), n))
+      expect = np.eye(K)
+      expect[:n, :n] = np.linalg.inv(S)
+      np.testing.assert_allclose(inv, expect, atol=1e-9 * np.abs(expect).max())
+    # float32 on a well-conditioned matrix
+    S = X @ X.T / n + np.eye(n)
+    inv32 = np.asarray(D.sweep_inverse(jnp.asarray(S, jnp.float32), n))
+    np.testing.assert_allclose(inv32, np.linalg.inv(S), atol=1e-5 * np.abs(np.linalg.inv(S)).max())
+
+
+@pytest.mark.parametrize("n,m,p", SIZES)
+def test_float32_matches_float64_qpax_on_random_qps(n, m, p):
+  batch = _batch(n, m, p, 16, seed=n)
+  ref = _qpax64(batch)
+  res = _dense(*[jnp.asarray(a, jnp.float32) for a in batch], iterations=20)
+  x = np.asarray(res.x)
+  assert np.all(np.isfinite(x))
+  assert _rel(x, ref).max() < 1e-3
+  Q, q, A, b, G, h = batch
+  eq = np.abs(np.einsum("bij,bj->bi", A, x) - b).max()
+  ineq = np.maximum(np.einsum("bij,bj->bi", G, x) - h, 0.0).max()
+  assert eq < 1e-4 * max(1.0, np.abs(b).max())
+  assert ineq < 1e-4 * max(1.0, np.abs(h).max())
+  # Some inequalities are active at the optimum, so the test exercises the complementarity.
+  assert np.any(np.einsum("bij,bj->bi", G, ref) - h > -1e-6)
+
+
+def test_float64_dense_is_qpax_iteration():
+  """Same algorithm: in float64 the dense solver follows qpax's iterates, step for step."""
+  batch = _batch(28, 6, 44, 4, seed=3)
+  with jax.enable_x64(True):
+    args = [jnp.asarray(a, jnp.float64) for a in batch]
+    x_q = jax.vmap(lambda *a: qpax.solve_qp(*a, solver_tol=0.0, max_iter=6)[0])(*args)
+    x_d = _dense(*args, iterations=6).x
+    np.testing.assert_allclose(np.asarray(x_d), np.asarray(x_q), rtol=1e-8, atol=1e-9)
+
+
+def test_padding_does_not_change_the_solution():
+  n, m, p = 32, 16, 64  # exactly the padded sizes: no padding at all
+  batch = _batch(n, m, p, 4, seed=5)
+  with jax.enable_x64(True):
+    args = [jnp.asarray(a, jnp.float64) for a in batch]
+    exact = _dense(*args, iterations=12, sizes=(32, 16, 64))
+    padded = _dense(*args, iterations=12, sizes=(64, 32, 128))
+    np.testing.assert_allclose(np.asarray(padded.x), np.asarray(exact.x), rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(padded.z), np.asarray(exact.z), rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(padded.y), np.asarray(exact.y), rtol=1e-9, atol=1e-10)
+    # Padded rows and variables stay inert: zero x and multipliers, unit slack.
+    full = D.solve_padded(*D.pad_qp(*[a[0] for a in args], sizes=(64, 32, 128))[0], n=n, m=m, p=p,
+                          iterations=12)
+    assert np.all(np.asarray(full.x[n:]) == 0.0)
+    assert np.all(np.asarray(full.y[m:]) == 0.0)
+    assert np.all(np.asarray(full.z[p:]) == 0.0) and np.all(np.asarray(full.s[p:]) == 1.0)
+
+
+def test_pallas_interpret_matches_dense():
+  batch = [jnp.asarray(a, jnp.float32) for a in _batch(28, 6, 44, 4, seed=7)]
+  x_dense = np.asarray(_dense(*batch, iterations=10).x)
+  x_grid = np.asarray(_dense(*batch, iterations=10, backend="pallas", interpret=True).x)
+  np.testing.assert_allclose(x_grid, x_dense, atol=1e-5 * np.abs(x_dense).max())
+  # The controller's path: `vmap` of the single-QP kernel (Pallas turns the batch into the grid).
+  solve = jax.jit(jax.vmap(lambda *a: qplib.solve(qplib.QP(*a), 10, "pallas").x))
+  x_vmap = np.asarray(solve(*batch))
+  np.testing.assert_allclose(x_vmap, x_dense, atol=1e-5 * np.abs(x_dense).max())
+
+
+@pytest.fixture(scope="module")
+def wbc_cases():
+  """Perturbed standing states of h1_2 and bruce with a CoM push, one with a swing foot."""
+  cases = []
+  for name in ["h1_2", "bruce"]:
+    r, _, _ = _standing(name)
+    cfg = C.WBCConfig.for_robot(r)
+    for seed in range(3):
+      _, dyn, ref = _standing(name, perturb=0.02, seed=seed)
+      ref = ref._replace(dcm=ref.dcm + np.array([0.02, -0.01, 0.0]))
+      if seed == 2:
+        ref = ref._replace(stance=np.array([1.0, 0.0]))
+      cases.append((name, cfg, dyn, ref))
+  return cases
+
+
+_control = jax.jit(C.control, static_argnums=2)
+_build = jax.jit(C.build_qp, static_argnums=2)
+_solve = jax.jit(qplib.solve, static_argnums=(1, 2))
+
+
+def test_float32_dense_matches_float64_on_wbc_qps(wbc_cases):
+  for name, cfg, dyn, ref in wbc_cases:
+    dense = dataclasses.replace(cfg, qp_solver="dense")
+    with jax.enable_x64(True):
+      d64, r64 = _cast(dyn, jnp.float64), _cast(ref, jnp.float64)
+      problem64, _ = _build(d64, r64, cfg)
+      x64 = np.asarray(_solve(problem64, 40, "qpax").x)
+      tau64 = np.asarray(C.torques_from_solution(d64, cfg, jnp.asarray(x64)))
+    d32, r32 = _cast(dyn, jnp.float32), _cast(ref, jnp.float32)
+    tau32, diag = _control(d32, r32, dense)
+    assert not bool(diag.fallback), name
+    assert _rel(np.asarray(tau32), tau64) < 1e-3, name
+    problem32, _ = _build(d32, r32, dense)
+    sol = _solve(problem32, dense.iterations, "dense")
+    assert _rel(np.asarray(sol.x), x64) < 1e-3, name
+    assert float(sol.eq_residual) < 1e-4 and float(sol.ineq_violation) < 1e-4, name
+
+
+def test_non_finite_input_is_flagged():
+  Q, q, A, b, G, h = [a[0] for a in _batch(28, 6, 44, 1, seed=9)]
+  for field, value in [("Q", np.nan), ("q", np.inf), ("G", np.nan), ("h", np.nan)]:
+    qp = dict(Q=Q, q=q, A=A, b=b, G=G, h=h)
+    qp[field] = qp[field].copy()
+    qp[field].flat[0] = value
+    sol = _solve(qplib.QP(*[jnp.asarray(qp[k], jnp.float32) for k in "Q q A b G h".split()]), 10,
+                 "dense")
+    assert not bool(sol.finite), field
+
+
+def test_controller_falls_back_with_dense(wbc_cases):
+  name, cfg, dyn, ref = wbc_cases[0]
+  r = robots.load(name)
+  dense = dataclasses.replace(cfg, qp_solver="dense")
+  # A NaN state gives a non-finite QP: flagged, torques finite.
+  bad = dyn.replace(qvel=np.full_like(np.asarray(dyn.qvel), np.nan))
+  tau, diag = _control(_cast(bad, jnp.float32), _cast(ref, jnp.float32), dense)
+  assert bool(diag.fallback) and np.all(np.isfinite(np.asarray(tau)))
+  # An infeasible QP (tiny torque limits) gives a finite but violating x: rejected, not used.
+  weak = dataclasses.replace(dense, torque_limits=tuple(1e-3 for _ in range(r.nu)))
+  tau, diag = _control(_cast(dyn, jnp.float32), _cast(ref, jnp.float32), weak)
+  assert bool(diag.fallback)
+  assert np.all(np.isfinite(np.asarray(tau))) and np.all(np.abs(np.asarray(tau)) <= 1e-3 + 1e-9)
+
+
+def test_unknown_solver_is_rejected():
+  r = robots.load("bruce")
+  with pytest.raises(ValueError, match="qp_solver"):
+    C.WBCConfig.for_robot(r, qp_solver="cholesky")
+  qp = qplib.QP(*[jnp.asarray(a[0], jnp.float32) for a in _batch(28, 6, 44, 1)])
+  with pytest.raises(ValueError, match="unknown QP solver"):
+    qplib.solve(qp, 5, "cholesky")
+  with pytest.raises(ValueError, match="backend"):
+    D.solve_batched(*[jnp.asarray(a) for a in _batch(28, 6, 44, 1)], iterations=5, backend="cuda")
