@@ -189,3 +189,32 @@ def test_method_presets_and_overrides():
     ppo_lib.make_config("bor", not_a_field=1)
   with pytest.raises(KeyError):
     ppo_lib.make_config("dagger")
+
+
+def test_fixed_targets_match_in_loss_targets_at_the_same_critic_and_stay_fixed():
+  """`with_targets` computes GAE once; at the critic it used, the loss equals the in-loss (Brax)
+  form, and with another critic the stored targets, not the new critic's, enter the loss."""
+  net_cfg = networks_lib.NetworkConfig(lstm_sizes=(4, 4), policy_hidden_sizes=(8,),
+                                       value_hidden_sizes=(8,))
+  nets = networks_lib.make_networks(net_cfg, {"state": (3,), "privileged_state": (5,)}, 2,
+                                    [2.0, 3.0])
+  params = networks_lib.init_params(nets, jax.random.PRNGKey(1))
+  other = networks_lib.init_params(nets, jax.random.PRNGKey(2))
+  norm = {"state": networks_lib.init_statistics(3),
+          "privileged_state": networks_lib.init_statistics(5)}
+  tr, boot = _tiny_rollout()
+  rollout = losses.Rollout(tr, networks_lib.init_carry(net_cfg, (2,)), boot)
+  cfg = ppo_lib.make_config("bor", normalize_advantage=False, discounting=0.9, gae_lambda=0.8)
+  fixed = losses.with_targets(params, norm, rollout, nets, cfg)
+  assert fixed.transitions.advantage.shape == (4, 2)
+  l_brax, m_brax = losses.compute_loss(params, norm, rollout, nets, cfg)
+  l_fixed, m_fixed = losses.compute_loss(params, norm, fixed, nets, cfg)
+  assert float(l_fixed) == pytest.approx(float(l_brax), rel=1e-6)
+  # A different critic: the value loss is measured against the stored targets.
+  moved = {"policy": params["policy"], "value": other["value"]}
+  _, m_moved = losses.compute_loss(moved, norm, fixed, nets, cfg)
+  v_new = nets.critic.apply(other["value"], tr.obs["privileged_state"])
+  ref = np.mean((np.asarray(v_new) - np.asarray(fixed.transitions.value_target)) ** 2)
+  assert float(m_moved["loss/value"]) == pytest.approx(ref, rel=1e-5)
+  _, m_moved_brax = losses.compute_loss(moved, norm, rollout, nets, cfg)
+  assert abs(float(m_moved_brax["loss/value"]) - ref) > 1e-3

@@ -391,10 +391,15 @@ def _quat_to_mat(q):
 
 
 # Training defaults for the bipeds: 10 s episodes (2000 control steps), rewards of Table III
-# (up to ~31 per step) scaled towards O(1) for the critic, and a residual that starts small
+# (up to ~31 per step) scaled so that the critic's targets stay O(10), and a residual that starts small
 # (std = e^-3.5 ≈ 3% of each torque limit) so that early exploration does not topple the base.
-PPO_DEFAULTS = {"episode_length": EnvConfig().episode_length, "reward_scaling": 0.05,
-                "network.init_log_std": -3.5}
+# The paper trains one env with many gradient steps per sample; with hundreds of envs we keep
+# that ratio up with 16 epochs of 4 minibatches (64 Adam steps per rollout) and a larger step
+# size. Evaluations (`--set num_evals=N`) follow the paper's protocol: 5 s episodes (1000 steps).
+PPO_DEFAULTS = {"episode_length": EnvConfig().episode_length, "reward_scaling": 0.01,
+                "network.init_log_std": -3.5, "num_minibatches": 4,
+                "num_updates_per_batch": 16, "learning_rate": 5e-4, "checkpoint_every": 25,
+                "eval_length": 1000, "eval_episodes": 128}
 
 for _name in ("kangaroo", "h1_2", "bruce"):
   envs.register(_name, lambda _n=_name, **kw: BipedEnv(_n, **kw), ppo_defaults=PPO_DEFAULTS)

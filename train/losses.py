@@ -31,6 +31,12 @@ class Transition(NamedTuple):
     episode_start: [T, B] 1.0 where obs is the first of an episode; the carry was reset there.
     behavior_log_prob: [T, B] log pi_old(action | history).
     sup_target: [T, B, nu] supervised target (tau* - tau_b, or tau* for direct torque).
+    value_target: [T, B] GAE value targets v_s, or None. `with_targets` fills it (and
+      `advantage`) once per update from the critic before the epochs, as rsl_rl and most PPO
+      codes do; left None, `compute_loss` recomputes them from the current critic on every
+      minibatch, as Brax does. Fixed targets keep many epochs from chasing the critic's own
+      moving bootstrap.
+    advantage: [T, B] GAE advantages, or None (see `value_target`).
   """
   obs: Dict[str, jax.Array]
   action: jax.Array
@@ -40,6 +46,8 @@ class Transition(NamedTuple):
   episode_start: jax.Array
   behavior_log_prob: jax.Array
   sup_target: jax.Array
+  value_target: Any = None
+  advantage: Any = None
 
 
 class Rollout(NamedTuple):
@@ -159,6 +167,28 @@ def replay_policy(networks: networks_lib.PPONetworks, policy_params: Any,
   return mean, log_std
 
 
+def _values_and_targets(value_params, normalizer, rollout: Rollout, networks, cfg):
+  """V(s_t), and GAE's (v_s, advantages) of a rollout under critic `value_params`. [T, B] each."""
+  data = rollout.transitions
+  clip = networks.config.obs_clip
+  priv = networks_lib.normalize(normalizer["privileged_state"], data.obs["privileged_state"], clip)
+  boot = networks_lib.normalize(normalizer["privileged_state"],
+                                rollout.bootstrap_obs["privileged_state"], clip)
+  values = networks.critic.apply(value_params, priv)
+  bootstrap_value = networks.critic.apply(value_params, boot)
+  vs, advantages = compute_gae(data.truncation, data.termination,
+                               data.reward * cfg.reward_scaling, values, bootstrap_value,
+                               cfg.gae_lambda, cfg.discounting)
+  return values, jax.lax.stop_gradient(vs), jax.lax.stop_gradient(advantages)
+
+
+def with_targets(params: Dict[str, Any], normalizer, rollout: Rollout, networks, cfg) -> Rollout:
+  """The rollout with `value_target` and `advantage` computed once, from the critic in `params`."""
+  _, vs, advantages = _values_and_targets(params["value"], normalizer, rollout, networks, cfg)
+  return rollout._replace(transitions=rollout.transitions._replace(value_target=vs,
+                                                                   advantage=advantages))
+
+
 def compute_loss(params: Dict[str, Any], normalizer: Dict[str, networks_lib.RunningStatistics],
                  rollout: Rollout, networks: networks_lib.PPONetworks, cfg) -> Tuple[jax.Array,
                                                                                     Dict[str, Any]]:
@@ -178,20 +208,15 @@ def compute_loss(params: Dict[str, Any], normalizer: Dict[str, networks_lib.Runn
   data = rollout.transitions
   clip = networks.config.obs_clip
   obs = networks_lib.normalize(normalizer["state"], data.obs["state"], clip)
-  priv = networks_lib.normalize(normalizer["privileged_state"], data.obs["privileged_state"], clip)
-  boot = networks_lib.normalize(normalizer["privileged_state"],
-                                rollout.bootstrap_obs["privileged_state"], clip)
 
   mean, log_std = replay_policy(networks, params["policy"], obs, data.episode_start,
                                 rollout.initial_carry)
   log_prob = networks_lib.gaussian_log_prob(data.action, mean, log_std)
 
-  values = networks.critic.apply(params["value"], priv)
-  bootstrap_value = networks.critic.apply(params["value"], boot)
-  vs, advantages = compute_gae(data.truncation, data.termination,
-                               data.reward * cfg.reward_scaling, values, bootstrap_value,
-                               cfg.gae_lambda, cfg.discounting)
-  vs, advantages = jax.lax.stop_gradient(vs), jax.lax.stop_gradient(advantages)
+  values, vs, advantages = _values_and_targets(params["value"], normalizer, rollout, networks,
+                                               cfg)
+  if data.advantage is not None:  # fixed once per update by `with_targets`
+    vs, advantages = data.value_target, data.advantage
   if cfg.normalize_advantage:
     advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
 

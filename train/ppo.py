@@ -3,7 +3,8 @@
 One update:
   1. Roll the LSTM actor through B envs for `unroll_length` = T steps (`lax.scan`), storing each
      sequence's initial carry; the carry is zeroed exactly where an episode starts.
-  2. `num_updates_per_batch` epochs (`lax.scan`), each shuffling the B sequences over envs (never
+  2. GAE value targets and advantages from the critic as it was before the update (fixed for all
+     epochs, as in rsl_rl), then `num_updates_per_batch` epochs (`lax.scan`), each shuffling the B sequences over envs (never
      across time) into `num_minibatches` minibatches (`lax.scan`), each a gradient step on
      L_total = w_rl L_rl + w_sup L_sup (eq. 9) with truncated BPTT over the T steps.
   3. Merge the rollout's observations into the running normalizer.
@@ -66,7 +67,7 @@ class PPOConfig:
     num_minibatches: minibatches per epoch; must divide num_envs.
     num_updates_per_batch: epochs over each rollout.
     learning_rate: Adam step size.
-    max_grad_norm: global gradient-norm clip.
+    max_grad_norm: gradient-norm clip, applied to the actor's and the critic's gradients apart.
     entropy_cost: weight of the entropy bonus in L_rl.
     value_cost: weight of the value MSE in L_rl.
     discounting: gamma.
@@ -76,6 +77,12 @@ class PPOConfig:
     normalize_observations: running mean/std normalization of both observations.
     reward_scaling: multiplies rewards in the RL loss (not the logged return).
     checkpoint_every: save a checkpoint every this many updates (and at the end).
+    num_evals: Brax's convention: evaluations of the deterministic policy spread evenly over
+      training, the first before any update and the last at the end (0: none, 1: at the end).
+    eval_episodes: episodes per evaluation, run batched from fixed keys (the same episodes each
+      time, so points of the curve are comparable).
+    eval_length: env steps of an evaluation episode (0: `episode_length`); it succeeds when it
+      does not terminate within them.
     seed: PRNG seed.
     network: actor/critic sizes.
     env_kwargs: extra env constructor arguments (e.g. {"beta": 1.0}).
@@ -104,6 +111,9 @@ class PPOConfig:
   normalize_observations: bool = True
   reward_scaling: float = 1.0
   checkpoint_every: int = 50
+  num_evals: int = 0
+  eval_episodes: int = 128
+  eval_length: int = 0
   seed: int = 0
   network: networks_lib.NetworkConfig = networks_lib.NetworkConfig()
   env_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
@@ -413,8 +423,12 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
                                     env.action_scale)
   train_env = wrappers.wrap_for_training(env, cfg.episode_length, cfg.action_repeat,
                                          cfg.full_reset)
-  optimizer = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
-                          optax.adam(cfg.learning_rate))
+  # The actor and the critic are clipped separately: a large supervised (or value) gradient
+  # must not shrink the other network's step through a shared global norm.
+  clip = optax.clip_by_global_norm(cfg.max_grad_norm)
+  optimizer = optax.chain(
+      optax.multi_transform({"policy": clip, "value": clip}, {"policy": "policy", "value": "value"}),
+      optax.adam(cfg.learning_rate))
   obs_keys = ("state", "privileged_state")
 
   def init(key: jax.Array) -> TrainingState:
@@ -487,6 +501,8 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
       rng, k_unroll, k_sgd = jax.random.split(ts.rng, 3)
       rollout, rs, stats = unroll_fn(ts.params["policy"], ts.normalizer, rs, k_unroll)
       whole = gather_fn(rollout)
+      # Value targets and advantages once, from the critic before this update's epochs.
+      whole = losses.with_targets(ts.params, ts.normalizer, whole, nets, cfg)
       # The loss normalizes with the statistics the rollout used, so the first epoch's ratio is
       # exactly 1; the new observations enter the statistics afterwards.
       (params, opt_state, _), metrics = jax.lax.scan(
@@ -572,6 +588,58 @@ def _data_parallel(ppo: PPO, cfg: PPOConfig, devices: Sequence[Any],
                       training_step=training_step, mesh=mesh, place=place)
 
 
+def make_evaluator(env, networks: networks_lib.PPONetworks, cfg: PPOConfig) -> Callable:
+  """`(policy_params, normalizer, key) -> metrics`: Brax-style evaluation of the mean action.
+
+  Runs `cfg.eval_episodes` episodes of the unwrapped `env` for `cfg.eval_length` steps (no
+  auto-reset; an episode counts until its first `done`). Returns `eval/success` (share of episodes
+  with no termination), `eval/return` (summed reward), `eval/length` (steps survived) and, for
+  every scalar env metric, `eval/<name>` averaged over the steps each episode was alive. Jitted
+  once; non-finite metrics count as 0 so a diverged episode cannot poison the means.
+  """
+  length = int(cfg.eval_length or cfg.episode_length)
+  n = int(cfg.eval_episodes)
+  clip = networks.config.obs_clip
+
+  def run(policy_params, normalizer, key):
+    states = jax.vmap(env.reset)(jax.random.split(key, n))
+    carry = networks_lib.init_carry(cfg.network, (n,))
+    zero = jnp.zeros((n,))
+    sums = jax.tree.map(lambda _: zero, states.metrics)
+
+    def body(c, _):
+      s, carry, alive, ret, sums = c
+      obs = networks_lib.normalize(normalizer["state"], s.obs["state"], clip)
+      carry, mean, _ = networks.actor.apply(policy_params, carry, obs)
+      s = jax.vmap(env.step)(s, mean)
+      finite = lambda x: jnp.where(jnp.isfinite(x), x, 0.0)
+      ret = ret + alive * finite(s.reward)
+      sums = jax.tree.map(lambda a, m: a + alive * finite(m), sums, s.metrics)
+      steps = alive
+      alive = alive * (1.0 - s.done)
+      return (s, carry, alive, ret, sums), steps
+
+    (_, _, alive, ret, sums), steps = jax.lax.scan(
+        body, (states, carry, jnp.ones((n,)), zero, sums), None, length=length)
+    survived = jnp.sum(steps, axis=0)
+    out = {"eval/success": jnp.mean(alive), "eval/return": jnp.mean(ret),
+           "eval/length": jnp.mean(survived)}
+    out.update({f"eval/{k}": jnp.sum(v) / jnp.maximum(jnp.sum(survived), 1.0)
+                for k, v in sums.items()})
+    return out
+
+  return jax.jit(run)
+
+
+def eval_steps(cfg: PPOConfig) -> list:
+  """Env-step marks at which `train` evaluates: `num_evals` evenly spaced, ending at the end."""
+  if cfg.num_evals <= 0:
+    return []
+  if cfg.num_evals == 1:
+    return [cfg.num_timesteps]
+  return [round(i * cfg.num_timesteps / (cfg.num_evals - 1)) for i in range(cfg.num_evals)]
+
+
 class EpisodeTracker:
   """Turns per-update sums of finished episodes into means, keeping the last value when no
   episode finished in an update."""
@@ -623,16 +691,40 @@ def train(env, cfg: PPOConfig, *, initial_state: Optional[TrainingState] = None,
   tracker = EpisodeTracker()
   history = []
   last_saved = int(ts.update_steps)
+  marks = [m for m in eval_steps(cfg) if m > int(ts.env_steps)
+           or (m == 0 and int(ts.update_steps) == 0)]
+  evaluator = make_evaluator(env, ppo.networks, cfg) if marks else None
+  eval_key = jax.random.PRNGKey(cfg.seed + 2)
+
+  def evaluate(ts) -> Dict[str, float]:
+    t0 = time.time()
+    out = evaluator(ts.params["policy"], ts.normalizer, eval_key)
+    out = {k: float(v) for k, v in jax.device_get(out).items()}
+    out["eval/wall_s"] = time.time() - t0
+    out["eval/env_steps"] = int(ts.env_steps)
+    return out
+
+  pending_eval = {}
+  if marks and marks[0] == 0:
+    marks.pop(0)
+    pending_eval = evaluate(ts)
   t_last, steps_last = time.time(), int(ts.env_steps)
   while int(ts.env_steps) < cfg.num_timesteps:
     ts, rs, metrics = ppo.training_step(ts, rs)
     metrics = tracker({k: float(v) for k, v in jax.device_get(metrics).items()})
     steps = int(ts.env_steps)
     now = time.time()
+    # Training throughput only: the time spent in evaluations is not counted.
     metrics["steps_per_second"] = (steps - steps_last) / max(now - t_last, 1e-9)
     metrics["env_steps"] = steps
     metrics["update"] = int(ts.update_steps)
-    t_last, steps_last = now, steps
+    metrics.update(pending_eval)
+    pending_eval = {}
+    if marks and (steps >= marks[0] or steps >= cfg.num_timesteps):
+      while marks and steps >= marks[0]:
+        marks.pop(0)
+      metrics.update(evaluate(ts))
+    t_last, steps_last = time.time(), steps
     history.append(metrics)
     if progress_fn is not None:
       progress_fn(steps, metrics)

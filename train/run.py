@@ -96,7 +96,9 @@ def _format(m: Dict[str, float]) -> str:
           f"{m['steps_per_second']:>9,.0f} steps/s | return {m['episode/return']:8.3f} | "
           f"success {m['episode/success']:5.2f} | loss {m['loss/total']:8.4f} "
           f"(policy {m['loss/policy']:7.4f} value {m['loss/value']:8.4f} "
-          f"entropy {m['loss/entropy']:7.3f} sup {m['loss/sup']:8.4f})")
+          f"entropy {m['loss/entropy']:7.3f} sup {m['loss/sup']:8.4f})"
+          + (f" | eval@{m['eval/env_steps']:,}: success {m['eval/success']:.2f}, return "
+             f"{m['eval/return']:.1f}" if "eval/success" in m else ""))
 
 
 def _truncate_metrics(path: str, max_step: int) -> None:

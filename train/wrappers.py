@@ -124,7 +124,9 @@ class AutoResetWrapper(Wrapper):
   """Resets an env in place on the step where it is done.
 
   With `full_reset=False` (Brax's convention) a finished env restarts from the state its first
-  `reset` produced, which is free. With `full_reset=True` every step also computes a fresh
+  `reset` produced, which is free. If the env keeps its own PRNG key in `info["rng"]`, the new
+  episode continues that key instead of replaying the first episode's, so its noise, delays and
+  commands are fresh draws (the model randomization drawn at the first reset stays). With `full_reset=True` every step also computes a fresh
   `reset` from a per-env key and selects it where done, so each episode gets new initial-state
   and model randomization, at the price of one `reset` per step.
 
@@ -159,6 +161,8 @@ class AutoResetWrapper(Wrapper):
       new_data, new_obs, new_info = fresh.data, fresh.obs, _env_info(fresh.info)
     else:
       new_data, new_obs, new_info = info["first_data"], info["first_obs"], info["first_info"]
+      if "rng" in new_info and "rng" in info:
+        new_info = dict(new_info, rng=jax.random.fold_in(info["rng"], 1))
     where = lambda a, b: jnp.where(state.done > 0, a, b)
     data = jax.tree.map(where, new_data, state.data)
     obs = jax.tree.map(where, new_obs, state.obs)
