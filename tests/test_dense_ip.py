@@ -51,7 +51,7 @@ def _rel(x, ref):
 
 
 _dense = jax.jit(D.solve_batched,
-                 static_argnames=("iterations", "backend", "interpret", "sizes", "reload"))
+                 static_argnames=("iterations", "backend", "interpret", "sizes"))
 
 
 def test_sweep_inverse_matches_numpy():
@@ -120,10 +120,8 @@ def test_padding_does_not_change_the_solution():
 def test_pallas_interpret_matches_dense():
   batch = [jnp.asarray(a, jnp.float32) for a in _batch(28, 6, 44, 4, seed=7)]
   x_dense = np.asarray(_dense(*batch, iterations=10).x)
-  for reload in [True, False]:  # data re-read at each use, or held
-    x_grid = np.asarray(_dense(*batch, iterations=10, backend="pallas", interpret=True,
-                               reload=reload).x)
-    np.testing.assert_allclose(x_grid, x_dense, atol=1e-5 * np.abs(x_dense).max())
+  x_grid = np.asarray(_dense(*batch, iterations=10, backend="pallas", interpret=True).x)
+  np.testing.assert_allclose(x_grid, x_dense, atol=1e-5 * np.abs(x_dense).max())
   # The controller's path: `vmap` of the single-QP kernel (Pallas turns the batch into the grid).
   solve = jax.jit(jax.vmap(lambda *a: qplib.solve(qplib.QP(*a), 10, "pallas").x))
   x_vmap = np.asarray(solve(*batch))

@@ -59,8 +59,7 @@ import jax.numpy as jnp
 from jax import lax
 
 M_PAD = 16  # padded number of equality rows (Triton's minimum dot dimension)
-NUM_WARPS = 8  # Triton warps per program (one QP)
-RELOAD = True  # kernel re-reads the QP data at each use instead of holding it in registers
+NUM_WARPS = 4  # Triton warps per program (one QP); see benchmarks/dense_ip_sass.py
 
 
 class Result(NamedTuple):
@@ -117,10 +116,10 @@ def sweep_inverse(S: jax.Array, n: int) -> jax.Array:
       S̃_kk = −1/d,   S̃_ik = S̃_ki = S_ik / d,   S̃_ij = S_ij − S_ik S_kj / d   (d = S_kk),
 
   and sweeping every pivot leaves −S⁻¹. The loop is a `fori_loop` over the pivots with a static trip
-  count; row/column k are read with masked reductions over an iota, and the update is a rank-1
-  product with `where` fixing row/column k, so the routine lowers to Triton (no dynamic indexing).
-  The outer product is formed as (c cᵀ)/d, which keeps the iterate exactly symmetric, so only the
-  column is extracted. No pivoting: the pivots of an SPD matrix are its Schur complements, > 0.
+  count; column k is read with a masked reduction over an iota (S stays symmetric up to rounding,
+  so row k is taken equal to it), the update is a rank-1 FMA, and `where` sets row/column k, so the
+  routine lowers to Triton (no dynamic indexing). No pivoting: the pivots of an SPD matrix are its
+  Schur complements, > 0.
 
   Args:
     S: (K, K) symmetric; rows and columns ≥ n must be zero except for 1 on the diagonal (padding).
@@ -142,16 +141,11 @@ def sweep_inverse(S: jax.Array, n: int) -> jax.Array:
     dinv = 1.0 / jnp.sum(jnp.where(ek, col, 0.0))  # 1 / S[k, k]
     u = col * dinv
     v = jnp.where(ek, -dinv, u)  # new row/column k
-    S = S - u[:, None] * col[None, :]
+    S = S - u[:, None] * col[None, :]  # one FMA per entry
     S = jnp.where(ek[:, None], v[None, :], S)
     return jnp.where(ek[None, :], v[:, None], S)
 
   return -lax.fori_loop(0, n, pivot, S)
-
-
-def _loader(a):
-  """A zero-argument function returning `a` (or `a` itself if it already is one)."""
-  return a if callable(a) else (lambda: a)
 
 
 def _step_length(v: jax.Array, dv: jax.Array) -> jax.Array:
@@ -171,10 +165,6 @@ def solve_padded(Q: jax.Array, q: jax.Array, A: jax.Array, b: jax.Array, G: jax.
   reductions, iota, `fori_loop` with a static trip count, and `dot`), so the same function runs
   under `jax.vmap` in XLA and inside one `pallas_call` program.
 
-  Each of Q, q, A, b, G, h may also be a zero-argument function returning the array; it is then
-  called at every use. The kernel passes Ref loads this way, so the problem data are re-read (from
-  L1/L2) where needed instead of being held in registers across the loop.
-
   Args:
     Q: (N, N) symmetric positive definite; padded block = identity, zero elsewhere.
     q: (N,), zero on padded entries.
@@ -188,28 +178,28 @@ def solve_padded(Q: jax.Array, q: jax.Array, A: jax.Array, b: jax.Array, G: jax.
   Returns:
     `Result` with padded x (N,), s (P,), z (P,), y (M,). Non-finite inputs give non-finite x.
   """
-  Q, q, A, b, G, h = [_loader(a) for a in (Q, q, A, b, G, h)]
-  P, M = G().shape[0], A().shape[0]
-  dtype = Q().dtype
+  P, M = G.shape[0], A.shape[0]
+  dtype = Q.dtype
   floor = float(jnp.finfo(dtype).eps) ** 0.5
   real = _iota((P,), 0) < p  # inequality rows that are not padding
   eq_pad = (_iota((M, M), 0) == _iota((M, M), 1)) & (_iota((M, M), 0) >= m)
+  At = A.T
 
   def schur(H):
     """H⁻¹, A H⁻¹ and F⁻¹ = (A H⁻¹ Aᵀ + I_pad)⁻¹."""
     Hinv = sweep_inverse(H, n)
-    AHinv = dot(A(), Hinv)
-    F = dot(AHinv, A().T)
+    AHinv = dot(A, Hinv)
+    F = dot(AHinv, At)
     F = jnp.where(eq_pad, 1.0, F)
     return Hinv, AHinv, sweep_inverse(F, m)
 
   # Initialization (CVXOPT/qpax): x, y minimize ½xᵀQx + qᵀx + ½‖Gx − h‖² s.t. Ax = b; then s and z
   # are G x − h shifted into the positive orthant.
-  Hinv, AHinv, Finv = schur(Q() + dot(G().T, G()))
-  r = _mtv(G(), h()) - q()
-  y = _mv(Finv, _mv(AHinv, r) - b())
-  x = _mv(Hinv, r - _mtv(A(), y))
-  e = _mv(G(), x) - h()
+  Hinv, AHinv, Finv = schur(Q + dot(G.T, G))
+  r = _mtv(G, h) - q
+  y = _mv(Finv, _mv(AHinv, r) - b)
+  x = _mv(Hinv, r - _mtv(A, y))
+  e = _mv(G, x) - h
   e_max = jnp.max(jnp.where(real, e, -jnp.inf))
   e_min = jnp.min(jnp.where(real, e, jnp.inf))
   s = jnp.where(e_max < 0, -e, -e + (1.0 + e_max))
@@ -221,29 +211,29 @@ def solve_padded(Q: jax.Array, q: jax.Array, A: jax.Array, b: jax.Array, G: jax.
     x, s, z, y = state
     s = jnp.where(real, jnp.maximum(s, floor), 1.0)
     z = jnp.where(real, jnp.maximum(z, floor), 0.0)
-    r1 = _mv(Q(), x) + q() + _mtv(A(), y) + _mtv(G(), z)
+    r1 = _mv(Q, x) + q + _mtv(A, y) + _mtv(G, z)
     r2 = s * z
-    r3 = _mv(G(), x) + s - h()
-    r4 = _mv(A(), x) - b()
+    r3 = _mv(G, x) + s - h
+    r4 = _mv(A, x) - b
     w = z / s
-    H = Q() + dot(G().T * w[None, :], G())
+    H = Q + dot(G.T * w[None, :], G)
     Hinv, AHinv, Finv = schur(H)
 
     def newton_once(v1, v2, v3, v4):
-      p1 = v1 + _mtv(G(), (z * v3 - v2) / s)
+      p1 = v1 + _mtv(G, (z * v3 - v2) / s)
       dy = _mv(Finv, _mv(AHinv, p1) - v4)
-      dx = _mv(Hinv, p1 - _mtv(A(), dy))
-      ds = v3 - _mv(G(), dx)
+      dx = _mv(Hinv, p1 - _mtv(A, dy))
+      ds = v3 - _mv(G, dx)
       dz = (v2 - z * ds) / s
       return dx, ds, dz, dy
 
     def newton(v1, v2, v3, v4):
       dx, ds, dz, dy = newton_once(v1, v2, v3, v4)
       for _ in range(refine):
-        e1 = v1 - (_mv(Q(), dx) + _mtv(A(), dy) + _mtv(G(), dz))
+        e1 = v1 - (_mv(Q, dx) + _mtv(A, dy) + _mtv(G, dz))
         e2 = jnp.where(real, v2 - (z * ds + s * dz), 0.0)
-        e3 = v3 - (_mv(G(), dx) + ds)
-        e4 = v4 - _mv(A(), dx)
+        e3 = v3 - (_mv(G, dx) + ds)
+        e4 = v4 - _mv(A, dx)
         cx, cs, cz, cy = newton_once(e1, e2, e3, e4)
         dx, ds, dz, dy = dx + cx, ds + cs, dz + cz, dy + cy
       return dx, ds, dz, dy
@@ -301,13 +291,9 @@ def solve(Q, q, A, b, G, h, iterations: int, *, sizes=None, refine: int = 0) -> 
 
 
 def _kernel(Q_ref, q_ref, A_ref, b_ref, G_ref, h_ref, x_ref, s_ref, z_ref, y_ref, *, n, m, p,
-            iterations, refine, reload):
-  refs = (Q_ref, q_ref, A_ref, b_ref, G_ref, h_ref)
-  if reload:  # read the data where used (fewer live registers)
-    data = [functools.partial(lambda r: r[...], r) for r in refs]
-  else:  # read once, keep in registers
-    data = [r[...] for r in refs]
-  res = solve_padded(*data, n=n, m=m, p=p, iterations=iterations, dot=pallas_dot, refine=refine)
+            iterations, refine):
+  res = solve_padded(Q_ref[...], q_ref[...], A_ref[...], b_ref[...], G_ref[...], h_ref[...],
+                     n=n, m=m, p=p, iterations=iterations, dot=pallas_dot, refine=refine)
   x_ref[...] = res.x
   s_ref[...] = res.s
   z_ref[...] = res.z
@@ -321,16 +307,13 @@ def _compiler_params(num_warps):
   return plt.CompilerParams(num_warps=num_warps, num_stages=1)
 
 
-def _pallas_call(padded, real, iterations, *, batched, interpret, num_warps, refine, reload):
+def _pallas_call(padded, real, iterations, *, batched, interpret, num_warps, refine):
   from jax.experimental import pallas as pl
   n, m, p = real
   Qp, qp, Ap, bp, Gp, hp = padded
   N, M, P = Qp.shape[-1], Ap.shape[-2], Gp.shape[-2]
-  kernel = functools.partial(_kernel, n=n, m=m, p=p, iterations=iterations, refine=refine,
-                             reload=reload)
+  kernel = functools.partial(_kernel, n=n, m=m, p=p, iterations=iterations, refine=refine)
   dtype = Qp.dtype
-  if interpret is None:
-    interpret = jax.default_backend() != "gpu"
   if batched:
     B = Qp.shape[0]
     mat = lambda r, c: pl.BlockSpec((None, r, c), lambda i: (i, 0, 0))
@@ -349,24 +332,26 @@ def _pallas_call(padded, real, iterations, *, batched, interpret, num_warps, ref
   return Result(*call(Qp, qp, Ap, bp, Gp, hp))
 
 
+def _default_interpret(interpret):
+  return jax.default_backend() != "gpu" if interpret is None else interpret
+
+
 def solve_pallas(Q, q, A, b, G, h, iterations: int, *, sizes=None, interpret=None,
-                 num_warps: int | None = NUM_WARPS, refine: int = 0, reload: bool = RELOAD
-                 ) -> Result:
+                 num_warps: int | None = NUM_WARPS, refine: int = 0) -> Result:
   """One unpadded QP through a grid-less `pallas_call` (one program).
 
   Meant to be `vmap`ped: Pallas' batching rule turns the batch axis into the kernel's grid, one
   program per QP, so a controller written for one QP gets the fused batched solve. Called alone it
-  launches a single program (no use on a GPU). Options as in `solve_batched`.
+  launches a single program (no use on a GPU). `interpret=None` interprets off-GPU.
   """
   padded, real = pad_qp(Q, q, A, b, G, h, sizes)
-  res = _pallas_call(padded, real, iterations, batched=False, interpret=interpret,
-                     num_warps=num_warps, refine=refine, reload=reload)
+  res = _pallas_call(padded, real, iterations, batched=False,
+                     interpret=_default_interpret(interpret), num_warps=num_warps, refine=refine)
   return _unpad(res, *real)
 
 
 def solve_batched(Q, q, A, b, G, h, iterations: int, backend: str = "jax", interpret=None, *,
-                  sizes=None, num_warps: int | None = NUM_WARPS, refine: int = 0,
-                  reload: bool = RELOAD) -> Result:
+                  sizes=None, num_warps: int | None = NUM_WARPS, refine: int = 0) -> Result:
   """A batch of QPs: Q (B, n, n), q (B, n), A (B, m, n), b (B, m), G (B, p, n), h (B, p).
 
   Args:
@@ -375,9 +360,8 @@ def solve_batched(Q, q, A, b, G, h, iterations: int, backend: str = "jax", inter
       `pallas_call` with grid (B,), one QP per program, all iterations fused in one launch).
     interpret: run the Pallas kernel in interpret mode (None: off-GPU only). Ignored for "jax".
     sizes: padded (N, M, P), default `padded_sizes(n, m, p)`.
-    num_warps: Triton warps per program (None: Triton's default, 4).
+    num_warps: Triton warps per program (None: Triton's default).
     refine: iterative refinement steps per Newton solve.
-    reload: in the kernel, read Q, G, A, ... from memory at each use rather than once.
 
   Returns:
     `Result` with unpadded (B, ·) arrays.
@@ -388,8 +372,8 @@ def solve_batched(Q, q, A, b, G, h, iterations: int, backend: str = "jax", inter
                            refine=refine)
     res = jax.vmap(fn)(*padded)
   elif backend == "pallas":
-    res = _pallas_call(padded, real, iterations, batched=True, interpret=interpret,
-                       num_warps=num_warps, refine=refine, reload=reload)
+    res = _pallas_call(padded, real, iterations, batched=True,
+                       interpret=_default_interpret(interpret), num_warps=num_warps, refine=refine)
   else:
     raise ValueError(f"unknown backend {backend!r}; expected 'jax' or 'pallas'")
   return _unpad(res, *real)

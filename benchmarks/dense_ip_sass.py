@@ -1,0 +1,144 @@
+"""Static cost of the fused `wbc_jax.dense_ip` Pallas kernel, without a GPU.
+
+    pip install triton          # any recent 3.x; only its compiler is used (no GPU, no torch)
+    python benchmarks/dense_ip_sass.py --sizes 42,6,72 28,6,44 --warps 4,8
+
+For each QP size (n, m, p) and Triton `num_warps` it
+  1. lowers `dense_ip.solve_batched(backend="pallas")` for CUDA with jax's own Pallas-Triton
+     lowering (this checks that every op of the per-QP function lowers to Triton IR),
+  2. compiles that Triton IR to PTX with the pip `triton` package (target sm_90, the H100), and the
+     PTX to SASS with `ptxas` (CUDA toolkit on PATH),
+  3. prints registers and spills per thread, and the SASS loop bodies: the sweep loop (one pivot)
+     and the interior point step, and a static estimate of warp-instructions per QP,
+
+        init + n·sweep_init + iterations·(step + n·sweep_step)        (× num_warps),
+
+  to compare kernel variants. XLA compiles the kernel with its own Triton and ptxas, so registers
+  and counts on the device can differ; the H100 issues about 132 SMs × 4 warp-instructions per
+  cycle, so 1e6 QPs/s needs well under ~0.9e6 warp-instructions per QP.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+
+import jax
+import jax.numpy as jnp
+from jax import export
+
+from wbc_jax import dense_ip as D
+
+_COMPILE = r"""
+import sys, triton
+from triton.backends.compiler import GPUTarget
+k = triton.compile(sys.argv[1], target=GPUTarget("cuda", 90, 32),
+                   options={"num_warps": int(sys.argv[2]), "num_stages": 1})
+open(sys.argv[3], "w").write(k.asm["ptx"])
+"""
+
+
+def triton_ir(n: int, m: int, p: int, iterations: int) -> str:
+  """Triton IR (text) of the batched kernel for (n, m, p), from jax's Pallas lowering."""
+  from jax._src.pallas.triton import pallas_call_registration as reg
+  captured = {}
+  lower = reg.lowering.lower_jaxpr_to_triton_module
+
+  def capture(*args, **kwargs):
+    res = lower(*args, **kwargs)
+    captured["ir"] = res.module.operation.get_asm(enable_debug_info=False)
+    return res
+
+  reg.lowering.lower_jaxpr_to_triton_module = capture
+  try:
+    B = 8
+    shapes = [(B, n, n), (B, n), (B, m, n), (B, m), (B, p, n), (B, p)]
+    args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
+    fn = jax.jit(lambda *a: D.solve_batched(*a, iterations=iterations, backend="pallas",
+                                            interpret=False).x)
+    export.export(fn, platforms=["cuda"], disabled_checks=[
+        export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])(*args)
+  finally:
+    reg.lowering.lower_jaxpr_to_triton_module = lower
+  return captured["ir"]
+
+
+def sass(ir: str, warps: int, workdir: str):
+  """(ptxas info text, [(address, instruction)]) for the IR compiled at `warps`."""
+  ttir = os.path.join(workdir, "kernel.ttir")
+  ptx = os.path.join(workdir, f"kernel_w{warps}.ptx")
+  cubin = os.path.join(workdir, f"kernel_w{warps}.cubin")
+  with open(ttir, "w") as f:
+    f.write(ir)
+  subprocess.run([sys.executable, "-c", _COMPILE, ttir, str(warps), ptx], check=True)
+  info = subprocess.run(["ptxas", "-arch=sm_90a", "-v", ptx, "-o", cubin], check=True,
+                        capture_output=True, text=True).stderr
+  import triton
+  cuobjdump = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin",
+                           "cuobjdump")
+  if not os.path.exists(cuobjdump):
+    cuobjdump = shutil.which("cuobjdump")
+  text = subprocess.run([cuobjdump, "-sass", cubin], check=True, capture_output=True,
+                        text=True).stdout
+  ins = []
+  for line in text.splitlines():
+    mt = re.match(r"\s*/\*([0-9a-f]{4,})\*/\s+(.*?);", line)
+    if mt:
+      ins.append((int(mt.group(1), 16), mt.group(2).strip()))
+  return info, ins
+
+
+def loops(ins):
+  """[(start, end)] instruction index ranges closed by a backward branch."""
+  index = {a: i for i, (a, _) in enumerate(ins)}
+  out = []
+  for i, (a, txt) in enumerate(ins):
+    mt = re.search(r"BRA (0x[0-9a-f]+)", txt)
+    if mt and int(mt.group(1), 16) < a and int(mt.group(1), 16) in index:
+      out.append((index[int(mt.group(1), 16)], i))
+  return out
+
+
+def estimate(ins, n: int, iterations: int):
+  """Static per-thread instruction count of one solve, and the loop sizes found."""
+  found = loops(ins)
+  outer = max(found, key=lambda r: r[1] - r[0])
+  size = lambda r: r[1] - r[0] + 1
+  inner = [r for r in found if outer[0] < r[0] and r[1] < outer[1]]
+  before = [r for r in found if r[1] < outer[0]]
+  step = size(outer) - sum(size(r) for r in inner) + n * sum(size(r) for r in inner)
+  init = len(ins) - size(outer) - sum(size(r) for r in before) + n * sum(size(r) for r in before)
+  return init + iterations * step, dict(sweep=[size(r) for r in inner], step=size(outer),
+                                        init_sweeps=[size(r) for r in before])
+
+
+def main():
+  ap = argparse.ArgumentParser()
+  ap.add_argument("--sizes", nargs="+", default=["42,6,72", "28,6,44"], help="n,m,p per QP")
+  ap.add_argument("--warps", default="4,8")
+  ap.add_argument("--iterations", type=int, default=20)
+  args = ap.parse_args()
+  print("| n,m,p | N,M,P | warps | regs | spill st/ld B | sweep pivot instrs | step instrs | "
+        "warp-instrs per QP |")
+  print("|---|---|---|---|---|---|---|---|")
+  with tempfile.TemporaryDirectory() as tmp:
+    for size in args.sizes:
+      n, m, p = (int(v) for v in size.split(","))
+      ir = triton_ir(n, m, p, args.iterations)
+      for warps in (int(w) for w in args.warps.split(",")):
+        info, ins = sass(ir, warps, tmp)
+        regs = re.search(r"Used (\d+) registers", info).group(1)
+        spill = re.search(r"(\d+) bytes spill stores, (\d+) bytes spill loads", info)
+        total, parts = estimate(ins, n, args.iterations)
+        print(f"| {size} | {','.join(map(str, D.padded_sizes(n, m, p)))} | {warps} | {regs} | "
+              f"{spill.group(1)}/{spill.group(2)} | {parts['sweep']} | {parts['step']} | "
+              f"{warps * total:,} |", flush=True)
+
+
+if __name__ == "__main__":
+  main()
