@@ -167,8 +167,8 @@ def main():
   lines = [f"Device: {dev.device_kind} ({dev.platform}); jax {jax.__version__}", "",
            "| robot | solver | n vars | iters | batch | compile s | step ms | QPs/s |",
            "|---|---|---|---|---|---|---|---|"]
-  acc_lines = ["| robot | solver | iters | ref iters | states | f32 fallbacks | max rel err | p99 | "
-               "mean | PIQP vs qpax f64 |", "|---|---|---|---|---|---|---|---|---|---|"]
+  acc_lines = ["| robot | solver | iters | ref iters | states | f32 fallbacks | max rel err | "
+               "p99 | mean | PIQP vs qpax f64 |", "|---|---|---|---|---|---|---|---|---|---|"]
   lat_lines = ["| robot | solver | f32 batch-1 ms | PIQP ms (setup+solve) |", "|---|---|---|---|"]
   for name in args.robots.split(","):
     robot, cfg, dyn, ref = sample_states(name, args.states)
@@ -182,9 +182,9 @@ def main():
     for solver in solvers:
       scfg = dataclasses.replace(cfg, qp_solver=solver)
       a = accuracy(scfg, dyn, ref, tau64, fallback64)
-      acc_lines.append(f"| {name} | {solver} | {cfg.iterations} | {ref_cfg.iterations} | {a['n']} | "
-                       f"{a['fallback32']} | {a['max']:.2e} | {a['p99']:.2e} | {a['mean']:.2e} | "
-                       f"{piqp_err:.2e} |")
+      acc_lines.append(f"| {name} | {solver} | {cfg.iterations} | {ref_cfg.iterations} | "
+                       f"{a['n']} | {a['fallback32']} | {a['max']:.2e} | {a['p99']:.2e} | "
+                       f"{a['mean']:.2e} | {piqp_err:.2e} |")
       print(acc_lines[-1], flush=True)
       lat = None
       for b in batches:
@@ -196,8 +196,9 @@ def main():
           lat = 1e3 * dt
       lat_lines.append(f"| {name} | {solver} | {'-' if lat is None else f'{lat:.3f}'} | "
                        f"{'-' if piqp_ms is None else f'{piqp_ms:.3f}'} |")
-  text = "\n".join(lines + ["", "Torque error of float32 against float64 qpax (states from walking):",
-                            ""] + acc_lines + ["", "Single-solve latency:", ""] + lat_lines)
+  title = "Torque error of float32 against float64 qpax (states from walking):"
+  text = "\n".join(lines + ["", title, ""] + acc_lines + ["", "Single-solve latency:", ""]
+                   + lat_lines)
   print(text)
   if args.out:
     with open(args.out, "w") as f:

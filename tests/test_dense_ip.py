@@ -50,8 +50,17 @@ def _rel(x, ref):
   return np.max(np.abs(x - ref), axis=-1) / np.max(np.abs(ref), axis=-1)
 
 
-_dense = jax.jit(D.solve_batched,
-                 static_argnames=("iterations", "backend", "interpret", "sizes"))
+_dense = jax.jit(D.solve_batched, static_argnames=("iterations", "backend", "interpret", "sizes",
+                                                  "dot_precision"))
+
+
+def test_tf32x3_emulation_is_close_to_float32():
+  rng = np.random.default_rng(2)
+  a, b = rng.normal(size=(64, 128)), rng.normal(size=(128, 64))
+  exact = a @ b
+  approx = np.asarray(D.tf32x3_dot_emulated(jnp.asarray(a, jnp.float32),
+                                            jnp.asarray(b, jnp.float32)))
+  assert np.abs(approx - exact).max() < 1e-5 * np.abs(a).max() * np.abs(b).max() * 128
 
 
 def test_sweep_inverse_matches_numpy():
@@ -72,11 +81,12 @@ def test_sweep_inverse_matches_numpy():
     np.testing.assert_allclose(inv32, np.linalg.inv(S), atol=1e-5 * np.abs(np.linalg.inv(S)).max())
 
 
-@pytest.mark.parametrize("n,m,p", SIZES)
-def test_float32_matches_float64_qpax_on_random_qps(n, m, p):
+@pytest.mark.parametrize("n,m,p,dot", [(*SIZES[0], "ieee"), (*SIZES[1], "ieee"),
+                                       (*SIZES[0], "tf32x3")])
+def test_float32_matches_float64_qpax_on_random_qps(n, m, p, dot):
   batch = _batch(n, m, p, 16, seed=n)
   ref = _qpax64(batch)
-  res = _dense(*[jnp.asarray(a, jnp.float32) for a in batch], iterations=20)
+  res = _dense(*[jnp.asarray(a, jnp.float32) for a in batch], iterations=20, dot_precision=dot)
   x = np.asarray(res.x)
   assert np.all(np.isfinite(x))
   assert _rel(x, ref).max() < 1e-3

@@ -94,6 +94,46 @@ def pallas_dot(a: jax.Array, b: jax.Array) -> jax.Array:
   return plt.dot(a, b, allow_tf32=False)
 
 
+def pallas_dot_tf32x3(a: jax.Array, b: jax.Array) -> jax.Array:
+  """Matrix product inside a Pallas Triton kernel as 3 TF32 tensor-core products (≈ float32)."""
+  from jax.experimental.pallas import triton as plt
+  return plt.dot(a, b, precision=lax.DotAlgorithmPreset.TF32_TF32_F32_X3)
+
+
+def _to_tf32(a: jax.Array) -> jax.Array:
+  """Truncates float32 to TF32's 10 mantissa bits (bit mask; for the emulation)."""
+  bits = lax.bitcast_convert_type(a, jnp.int32)
+  return lax.bitcast_convert_type(bits & jnp.int32(-8192), jnp.float32)
+
+
+def tf32x3_dot_emulated(a: jax.Array, b: jax.Array) -> jax.Array:
+  """3xTF32 in float32 arithmetic: a_hi b_hi + a_hi b_lo + a_lo b_hi with TF32 parts.
+
+  What `pallas_dot_tf32x3` does on tensor cores (there with round-to-nearest splits), for XLA on
+  CPU and Pallas' interpret mode, where the TF32 algorithms do not exist.
+  """
+  a_hi, b_hi = _to_tf32(a), _to_tf32(b)
+  a_lo, b_lo = _to_tf32(a - a_hi), _to_tf32(b - b_hi)
+  return xla_dot(a_hi, b_lo) + xla_dot(a_lo, b_hi) + xla_dot(a_hi, b_hi)
+
+
+DOT_PRECISIONS = ("ieee", "tf32x3")
+
+
+def _dot_for(precision: str, pallas: bool, interpret: bool):
+  """The `dot` for a precision ("ieee" or "tf32x3") and a backend."""
+  if precision == "ieee":
+    return pallas_dot if pallas and not interpret else xla_dot
+  if precision == "tf32x3":
+    if pallas and not interpret:
+      return pallas_dot_tf32x3
+    if jax.default_backend() == "gpu":
+      return lambda a, b: jnp.dot(a, b, precision=lax.DotAlgorithmPreset.TF32_TF32_F32_X3,
+                                  preferred_element_type=jnp.float32)
+    return tf32x3_dot_emulated
+  raise ValueError(f"unknown dot precision {precision!r}; expected one of {DOT_PRECISIONS}")
+
+
 def _mv(A: jax.Array, x: jax.Array) -> jax.Array:
   """A x as broadcast-multiply-sum. A: (r, c), x: (c,) -> (r,)."""
   return jnp.sum(A * x[None, :], axis=1)
@@ -283,17 +323,19 @@ def _unpad(res: Result, n: int, m: int, p: int) -> Result:
   return Result(res.x[..., :n], res.s[..., :p], res.z[..., :p], res.y[..., :m])
 
 
-def solve(Q, q, A, b, G, h, iterations: int, *, sizes=None, refine: int = 0) -> Result:
+def solve(Q, q, A, b, G, h, iterations: int, *, sizes=None, refine: int = 0,
+          dot_precision: str = "ieee") -> Result:
   """One unpadded QP in XLA (pads, runs `solve_padded` with `xla_dot`, unpads). `vmap` it."""
   padded, (n, m, p) = pad_qp(Q, q, A, b, G, h, sizes)
-  res = solve_padded(*padded, n=n, m=m, p=p, iterations=iterations, refine=refine)
+  res = solve_padded(*padded, n=n, m=m, p=p, iterations=iterations, refine=refine,
+                     dot=_dot_for(dot_precision, pallas=False, interpret=False))
   return _unpad(res, n, m, p)
 
 
 def _kernel(Q_ref, q_ref, A_ref, b_ref, G_ref, h_ref, x_ref, s_ref, z_ref, y_ref, *, n, m, p,
-            iterations, refine):
+            iterations, refine, dot):
   res = solve_padded(Q_ref[...], q_ref[...], A_ref[...], b_ref[...], G_ref[...], h_ref[...],
-                     n=n, m=m, p=p, iterations=iterations, dot=pallas_dot, refine=refine)
+                     n=n, m=m, p=p, iterations=iterations, dot=dot, refine=refine)
   x_ref[...] = res.x
   s_ref[...] = res.s
   z_ref[...] = res.z
@@ -307,12 +349,14 @@ def _compiler_params(num_warps):
   return plt.CompilerParams(num_warps=num_warps, num_stages=1)
 
 
-def _pallas_call(padded, real, iterations, *, batched, interpret, num_warps, refine):
+def _pallas_call(padded, real, iterations, *, batched, interpret, num_warps, refine,
+                 dot_precision):
   from jax.experimental import pallas as pl
   n, m, p = real
   Qp, qp, Ap, bp, Gp, hp = padded
   N, M, P = Qp.shape[-1], Ap.shape[-2], Gp.shape[-2]
-  kernel = functools.partial(_kernel, n=n, m=m, p=p, iterations=iterations, refine=refine)
+  kernel = functools.partial(_kernel, n=n, m=m, p=p, iterations=iterations, refine=refine,
+                             dot=_dot_for(dot_precision, pallas=True, interpret=interpret))
   dtype = Qp.dtype
   if batched:
     B = Qp.shape[0]
@@ -337,21 +381,24 @@ def _default_interpret(interpret):
 
 
 def solve_pallas(Q, q, A, b, G, h, iterations: int, *, sizes=None, interpret=None,
-                 num_warps: int | None = NUM_WARPS, refine: int = 0) -> Result:
+                 num_warps: int | None = NUM_WARPS, refine: int = 0,
+                 dot_precision: str = "ieee") -> Result:
   """One unpadded QP through a grid-less `pallas_call` (one program).
 
   Meant to be `vmap`ped: Pallas' batching rule turns the batch axis into the kernel's grid, one
   program per QP, so a controller written for one QP gets the fused batched solve. Called alone it
-  launches a single program (no use on a GPU). `interpret=None` interprets off-GPU.
+  launches a single program (no use on a GPU). Options as in `solve_batched`.
   """
   padded, real = pad_qp(Q, q, A, b, G, h, sizes)
   res = _pallas_call(padded, real, iterations, batched=False,
-                     interpret=_default_interpret(interpret), num_warps=num_warps, refine=refine)
+                     interpret=_default_interpret(interpret), num_warps=num_warps, refine=refine,
+                     dot_precision=dot_precision)
   return _unpad(res, *real)
 
 
 def solve_batched(Q, q, A, b, G, h, iterations: int, backend: str = "jax", interpret=None, *,
-                  sizes=None, num_warps: int | None = NUM_WARPS, refine: int = 0) -> Result:
+                  sizes=None, num_warps: int | None = NUM_WARPS, refine: int = 0,
+                  dot_precision: str = "ieee") -> Result:
   """A batch of QPs: Q (B, n, n), q (B, n), A (B, m, n), b (B, m), G (B, p, n), h (B, p).
 
   Args:
@@ -360,8 +407,10 @@ def solve_batched(Q, q, A, b, G, h, iterations: int, backend: str = "jax", inter
       `pallas_call` with grid (B,), one QP per program, all iterations fused in one launch).
     interpret: run the Pallas kernel in interpret mode (None: off-GPU only). Ignored for "jax".
     sizes: padded (N, M, P), default `padded_sizes(n, m, p)`.
-    num_warps: Triton warps per program (None: Triton's default).
-    refine: iterative refinement steps per Newton solve.
+    num_warps: Triton warps per program (None: Triton's default, 4).
+    refine: iterative refinement steps per Newton solve (measured: no gain on the WBC's QPs).
+    dot_precision: "ieee" (float32 FMA products, the default) or "tf32x3" (the three matrix
+      products per step on tensor cores as 3 TF32 passes, ≈ float32 accuracy; emulated off-GPU).
 
   Returns:
     `Result` with unpadded (B, ·) arrays.
@@ -369,11 +418,13 @@ def solve_batched(Q, q, A, b, G, h, iterations: int, backend: str = "jax", inter
   padded, real = pad_qp(Q, q, A, b, G, h, sizes)
   if backend == "jax":
     fn = functools.partial(solve_padded, n=real[0], m=real[1], p=real[2], iterations=iterations,
-                           refine=refine)
+                           refine=refine, dot=_dot_for(dot_precision, pallas=False,
+                                                       interpret=False))
     res = jax.vmap(fn)(*padded)
   elif backend == "pallas":
     res = _pallas_call(padded, real, iterations, batched=True,
-                       interpret=_default_interpret(interpret), num_warps=num_warps, refine=refine)
+                       interpret=_default_interpret(interpret), num_warps=num_warps, refine=refine,
+                       dot_precision=dot_precision)
   else:
     raise ValueError(f"unknown backend {backend!r}; expected 'jax' or 'pallas'")
   return _unpad(res, *real)
