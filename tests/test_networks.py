@@ -123,3 +123,19 @@ def test_export_roundtrip_gives_identical_actions(tmp_path, policy):
     np.testing.assert_array_equal(np.asarray(action), np.asarray(mean))
   assert float(jnp.max(jnp.abs(mean))) > 1e-2
   assert exported.config["action_size"] == 3
+
+
+def test_log_std_parameter_is_projected_into_its_range_and_can_come_back():
+  cfg = networks_lib.NetworkConfig(lstm_sizes=(4, 4), policy_hidden_sizes=(8,),
+                                   value_hidden_sizes=(8,), init_log_std=-3.5, max_log_std=-3.0)
+  nets = networks_lib.make_networks(cfg, {"state": (3,), "privileged_state": (5,)}, 2, [2.0, 3.0])
+  policy = networks_lib.init_params(nets, jax.random.PRNGKey(0))["policy"]
+  inner = dict(policy["params"], log_std=jnp.array([-2.0, -9.0]))
+  projected = networks_lib.project_params({**policy, "params": inner}, cfg)
+  np.testing.assert_allclose(projected["params"]["log_std"], [-3.0, cfg.min_log_std])
+  # At the bound the NLL of a small error still has a gradient pulling the std down.
+  def nll(p):
+    _, mean, log_std = nets.actor.apply(p, networks_lib.init_carry(cfg, (1,)), jnp.zeros((1, 3)))
+    return -jnp.sum(networks_lib.gaussian_log_prob(mean, mean, log_std))
+  g = jax.grad(nll)(projected)["params"]["log_std"]
+  assert float(g[0]) > 0.0  # descending it lowers log_std

@@ -216,6 +216,19 @@ def init_params(networks: PPONetworks, key: jax.Array) -> Dict[str, Any]:
   return {"policy": policy, "value": value}
 
 
+def project_params(policy_params: Dict[str, Any], config: NetworkConfig) -> Dict[str, Any]:
+  """Clips the actor's log-std parameter into [min_log_std, max_log_std] after an update.
+
+  The forward pass clips too, but a clipped parameter gets no gradient and would stay stuck at the
+  bound; projecting the parameter itself keeps it inside, where the loss can move it back.
+  """
+  inner = dict(policy_params["params"])
+  if "log_std" not in inner:
+    return policy_params
+  inner["log_std"] = jnp.clip(inner["log_std"], config.min_log_std, config.max_log_std)
+  return {**policy_params, "params": inner}
+
+
 def gaussian_log_prob(x: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
   """log N(x; mean, exp(log_std)^2) summed over the last axis: (..., nu) -> (...)."""
   z = (x - mean) * jnp.exp(-log_std)

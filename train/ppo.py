@@ -490,6 +490,7 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
     (_, metrics), grads = grad_fn(params, normalizer, minibatch, nets, cfg)
     updates, opt_state = optimizer.update(grads, opt_state, params)
     params = optax.apply_updates(params, updates)
+    params = {**params, "policy": networks_lib.project_params(params["policy"], cfg.network)}
     metrics["grad_norm"] = optax.tree.norm(grads)
     return (params, opt_state, normalizer), metrics
 
@@ -617,6 +618,10 @@ def make_evaluator(env, networks: networks_lib.PPONetworks, cfg: PPOConfig) -> C
       sums = jax.tree.map(lambda a, m: a + alive * finite(m), sums, s.metrics)
       steps = alive
       alive = alive * (1.0 - s.done)
+      # A finished episode restarts from its first state: its steps no longer count, and a
+      # fallen robot would otherwise keep the batch's contact solver at its iteration limit.
+      s = jax.tree.map(lambda a, b: jnp.where(
+          jnp.reshape(alive > 0, alive.shape + (1,) * (a.ndim - 1)), a, b), s, states)
       return (s, carry, alive, ret, sums), steps
 
     (_, _, alive, ret, sums), steps = jax.lax.scan(
