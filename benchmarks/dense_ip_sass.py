@@ -1,7 +1,8 @@
 """Static cost of the fused `wbc_jax.dense_ip` Pallas kernel, without a GPU.
 
     pip install triton          # any recent 3.x; only its compiler is used (no GPU, no torch)
-    python benchmarks/dense_ip_sass.py --sizes 42,6,72 28,6,44 --warps 4,8 [--dot ieee,tf32x3]
+    python benchmarks/dense_ip_sass.py --sizes 42,6,72 28,6,44 --warps 4,8 [--dot ieee,tf32x3] \
+        [--tiling split,pow2]
 
 For each QP size (n, m, p) and Triton `num_warps` it
   1. lowers `dense_ip.solve_batched(backend="pallas")` for CUDA with jax's own Pallas-Triton
@@ -11,7 +12,7 @@ For each QP size (n, m, p) and Triton `num_warps` it
   3. prints registers and spills per thread, and the SASS loop bodies: the sweep loop (one pivot)
      and the interior point step, and a static estimate of warp-instructions per QP,
 
-        (init + n·sweep_H + m·sweep_F + iterations·(step + n·sweep_H + m·sweep_F)) · num_warps,
+        (init + Σ_tiles n_c·sweep_H,c + m·sweep_F + iterations·(step + same sweeps)) · num_warps,
 
   to compare kernel variants. XLA compiles the kernel with its own Triton and ptxas, so registers
   and counts on the device can differ; the H100 issues about 132 SMs × 4 warp-instructions per
@@ -43,8 +44,8 @@ open(sys.argv[3], "w").write(k.asm["ptx"])
 """
 
 
-def triton_ir(n: int, m: int, p: int, iterations: int, dot_precision: str = "ieee"
-              ) -> str:
+def triton_ir(n: int, m: int, p: int, iterations: int, dot_precision: str = "ieee",
+              tiling: str = D.TILING) -> str:
   """Triton IR (text) of the batched kernel for (n, m, p), from jax's Pallas lowering."""
   from jax._src.pallas.triton import pallas_call_registration as reg
   captured = {}
@@ -61,7 +62,8 @@ def triton_ir(n: int, m: int, p: int, iterations: int, dot_precision: str = "iee
     shapes = [(B, n, n), (B, n), (B, m, n), (B, m), (B, p, n), (B, p)]
     args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
     fn = jax.jit(lambda *a: D.solve_batched(*a, iterations=iterations, backend="pallas",
-                                            interpret=False, dot_precision=dot_precision).x)
+                                            interpret=False, dot_precision=dot_precision,
+                                            tiling=tiling).x)
     export.export(fn, platforms=["cuda"], disabled_checks=[
         export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])(*args)
   finally:
@@ -105,20 +107,23 @@ def loops(ins):
   return out
 
 
-def estimate(ins, n: int, m: int, iterations: int):
+def estimate(ins, trips, iterations: int):
   """Static per-thread instruction count of one solve, and the loop sizes found.
 
-  The largest loop is the interior point step; inside it and before it, the largest loop is taken
-  to be the sweep of H (n pivots) and any other the sweep of F (m pivots; LLVM often unrolls it).
+  The largest loop is the interior point step. The loops inside it, and those before it (the
+  initialization), are taken in program order to be the sweeps of H's tiles and then of F, with
+  `trips` pivots each (a sweep LLVM unrolled has no loop and is counted as straight code).
   """
   found = loops(ins)
   size = lambda r: r[1] - r[0] + 1
   outer = max(found, key=size)
-  inner = sorted([r for r in found if outer[0] < r[0] and r[1] < outer[1]], key=size, reverse=True)
-  before = sorted([r for r in found if r[1] < outer[0]], key=size, reverse=True)
+  inner = sorted(r for r in found if outer[0] < r[0] and r[1] < outer[1])
+  before = sorted(r for r in found if r[1] < outer[0])
 
-  def expand(rs):  # dynamic count of the loops rs (their code counted once in the caller)
-    return sum((n if i == 0 else m) * size(r) - size(r) for i, r in enumerate(rs))
+  def expand(rs):  # extra dynamic count of the loops rs (their code is counted once already)
+    if len(rs) > len(trips):
+      raise ValueError(f"{len(rs)} loops for {len(trips)} sweeps: cannot assign trip counts")
+    return sum((t - 1) * size(r) for t, r in zip(trips, rs))
 
   step = size(outer) + expand(inner)
   init = len(ins) - size(outer) + expand(before)
@@ -131,22 +136,26 @@ def main():
   ap.add_argument("--warps", default="4,8")
   ap.add_argument("--iterations", type=int, default=20)
   ap.add_argument("--dot", default="ieee", help="comma list of dot precisions: ieee, tf32x3")
+  ap.add_argument("--tiling", default=D.TILING, help="comma list of tilings: split, pow2")
   args = ap.parse_args()
-  print("| n,m,p | N,M,P | dot | warps | regs | spill st/ld B | sweep pivot instrs | step instrs | "
-        "warp-instrs per QP |")
+  print("| n,m,p | tiles n / p | dot | warps | regs | spill st/ld B | sweep pivot instrs | "
+        "step instrs | warp-instrs per QP |")
   print("|---|---|---|---|---|---|---|---|---|")
   with tempfile.TemporaryDirectory() as tmp:
     for size in args.sizes:
       n, m, p = (int(v) for v in size.split(","))
-      for dot, warps in [(d, int(w)) for d in args.dot.split(",") for w in args.warps.split(",")]:
-        ir = triton_ir(n, m, p, args.iterations, dot)
+      combos = [(t, d, int(w)) for t in args.tiling.split(",") for d in args.dot.split(",")
+                for w in args.warps.split(",")]
+      for tiling, dot, warps in combos:
+        ir = triton_ir(n, m, p, args.iterations, dot, tiling)
+        lay = D.layout_for(n, m, p, tiling)
         info, ins = sass(ir, warps, tmp)
         regs = re.search(r"Used (\d+) registers", info).group(1)
         spill = re.search(r"(\d+) bytes spill stores, (\d+) bytes spill loads", info)
-        total, parts = estimate(ins, n, m, args.iterations)
-        print(f"| {size} | {','.join(map(str, D.padded_sizes(n, m, p)))} | {dot} | {warps} | "
-              f"{regs} | {spill.group(1)}/{spill.group(2)} | {parts['sweep']} | {parts['step']} | "
-              f"{warps * total:,} |", flush=True)
+        total, parts = estimate(ins, lay.n_real + (m,), args.iterations)
+        tiles = f"{'+'.join(map(str, lay.n_tiles))} / {'+'.join(map(str, lay.p_tiles))}"
+        print(f"| {size} | {tiles} | {dot} | {warps} | {regs} | {spill.group(1)}/{spill.group(2)} | "
+              f"{parts['sweep']} | {parts['step']} | {warps * total:,} |", flush=True)
 
 
 if __name__ == "__main__":

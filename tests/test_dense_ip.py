@@ -16,6 +16,7 @@ import robots
 from wbc_jax import controller as C
 from wbc_jax import dense_ip as D
 from wbc_jax import qp as qplib
+from wbc_jax import walk
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_wbc import _cast, _standing  # noqa: E402
@@ -51,7 +52,7 @@ def _rel(x, ref):
 
 
 _dense = jax.jit(D.solve_batched, static_argnames=("iterations", "backend", "interpret", "sizes",
-                                                  "dot_precision"))
+                                                  "dot_precision", "tiling"))
 
 
 def test_tf32x3_emulation_is_close_to_float32():
@@ -75,6 +76,19 @@ def test_sweep_inverse_matches_numpy():
       expect = np.eye(K)
       expect[:n, :n] = np.linalg.inv(S)
       np.testing.assert_allclose(inv, expect, atol=1e-9 * np.abs(expect).max())
+    # Tiles (32, 16) holding 42 real pivots: the same inverse as one padded tile.
+    Y = rng.normal(size=(42, 42))
+    padded = np.eye(48)
+    padded[:42, :42] = Y @ Y.T + 0.1 * np.eye(42)
+    tiles = ((jnp.asarray(padded[:32, :32]), jnp.asarray(padded[:32, 32:])),
+             (None, jnp.asarray(padded[32:, 32:])))
+    inv = jax.jit(D.sweep_inverse_tiled, static_argnums=1)(tiles, (32, 10))
+    assert inv[1][0] is None
+    expect = np.linalg.inv(padded)
+    for (i, j), block in {(0, 0): np.s_[:32, :32], (0, 1): np.s_[:32, 32:],
+                          (1, 1): np.s_[32:, 32:]}.items():
+      np.testing.assert_allclose(np.asarray(inv[i][j]), expect[block],
+                                 atol=1e-9 * np.abs(expect).max())
     # float32 on a well-conditioned matrix
     S = X @ X.T / n + np.eye(n)
     inv32 = np.asarray(D.sweep_inverse(jnp.asarray(S, jnp.float32), n))
@@ -125,10 +139,18 @@ def test_padding_does_not_change_the_solution():
     assert np.all(np.asarray(full.x[n:]) == 0.0)
     assert np.all(np.asarray(full.y[m:]) == 0.0)
     assert np.all(np.asarray(full.z[p:]) == 0.0) and np.all(np.asarray(full.s[p:]) == 1.0)
+    # Tiles with the least padding (42 = 32 + 10, 72 = 64 + 8) vs one power-of-two tile each.
+    args = [jnp.asarray(a, jnp.float64) for a in _batch(42, 6, 72, 4, seed=6)]
+    assert D.layout_for(42, 6, 72).n_tiles == (32, 16)
+    assert D.layout_for(42, 6, 72).p_tiles == (64, 16)
+    split = _dense(*args, iterations=12, tiling="split")
+    pow2 = _dense(*args, iterations=12, tiling="pow2")
+    np.testing.assert_allclose(np.asarray(split.x), np.asarray(pow2.x), rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(split.z), np.asarray(pow2.z), rtol=1e-9, atol=1e-10)
 
 
 def test_pallas_interpret_matches_dense():
-  batch = [jnp.asarray(a, jnp.float32) for a in _batch(28, 6, 44, 4, seed=7)]
+  batch = [jnp.asarray(a, jnp.float32) for a in _batch(42, 6, 72, 4, seed=7)]  # 2 × 2 tiles
   x_dense = np.asarray(_dense(*batch, iterations=10).x)
   x_grid = np.asarray(_dense(*batch, iterations=10, backend="pallas", interpret=True).x)
   np.testing.assert_allclose(x_grid, x_dense, atol=1e-5 * np.abs(x_dense).max())
@@ -212,3 +234,11 @@ def test_unknown_solver_is_rejected():
     qplib.solve(qp, 5, "cholesky")
   with pytest.raises(ValueError, match="backend"):
     D.solve_batched(*[jnp.asarray(a) for a in _batch(28, 6, 44, 1)], iterations=5, backend="cuda")
+
+
+def test_walks_with_the_dense_solver():
+  """Closed loop in C MuJoCo, h1_2 (2 × 2 tiles): same pass marks as tests/test_walk.py."""
+  out = walk.walk("h1_2", "0.2,0,0", 2.5, "mujoco", wbc_overrides=dict(qp_solver="dense"))
+  assert not out["fell"], out
+  assert out["dcm_error_cm_mean"] < 3.0 and out["foot_error_cm_mean"] < 1.0, out
+  assert out["qp_fallbacks"] == 0, out

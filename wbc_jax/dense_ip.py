@@ -30,33 +30,41 @@ Cholesky and triangular-solve launches. Here every operation is one a Pallas Tri
 express, so a whole solve — all iterations — is ONE kernel launch with one QP per program, the data
 staying in registers/shared memory:
 
-* H and F are inverted explicitly with the in-place Gauss-Jordan sweep operator (`sweep_inverse`),
-  a `fori_loop` over the pivots whose row/column are read with masked reductions — no
-  factorization routine, no dynamic indexing, no gather/scatter;
+* H and F are inverted explicitly with the in-place Gauss-Jordan sweep operator
+  (`sweep_inverse_tiled`), a `fori_loop` over the pivots whose column is read with masked
+  reductions — no factorization routine, no dynamic indexing, no gather/scatter;
 * every linear solve is then a matrix-vector product written as broadcast-multiply-sum;
-* the three matrix-matrix products per step (Gᵀ diag(w) G, A H⁻¹, (A H⁻¹) Aᵀ) go through an
-  injectable `dot` (`jnp.dot` at HIGHEST precision in the XLA path, Pallas' Triton `dot` with TF32
-  off in the kernel).
+* the matrix-matrix products per step (Gᵀ diag(w) G, A H⁻¹, (A H⁻¹) Aᵀ) go through an injectable
+  `dot` (`jnp.dot` at HIGHEST precision in the XLA path, Pallas' Triton `dot` with TF32 off in the
+  kernel, or optionally 3xTF32 on tensor cores).
 
-Arrays are zero-padded to power-of-two sizes N ≥ n, P ≥ p and M ≥ m (Triton's block shapes; every
-`dot` operand dimension ≥ 16). The padding is exact: padded variables have Q = 1 on the diagonal and
-zero q, A and G columns, so they stay at 0; padded inequality rows (0·x ≤ 1) are masked to s = 1,
-z = 0 with zero steps and do not enter μ, σ or the step length; padded equality rows (0 = 0) get 1
-on the diagonal of F, so their multiplier is exactly 0.
+Triton wants power-of-two block shapes (and every `dot` operand dimension ≥ 16), so the QP is
+zero-padded, and cut into power-of-two tiles: with `tiling="split"` (default) the n variables are
+split into column tiles and the p inequalities into row tiles with the least padding (42 variables
+-> 32 + 16, 72 inequalities -> 64 + 16); with "pow2" each is one tile of the next power of two
+(64 and 128), and the sweep's rank-1 updates cover 64 × 64 entries instead of 48 × 48. The
+m equalities are one tile of M ≥ 16 rows. The padding is exact: padded variables have Q = 1 on the
+diagonal and zero q, A and G columns, so they stay at 0; padded inequality rows (0·x ≤ 1) are masked
+to s = 1, z = 0 with zero steps and do not enter μ, σ or the step length; padded equality rows
+(0 = 0) get 1 on the diagonal of F, so their multiplier is exactly 0.
 
-Entry points: `solve_padded` (one padded QP; the function the kernel runs), `solve` (one unpadded
-QP, XLA; `vmap` it), `solve_pallas` (one unpadded QP through a grid-less `pallas_call`; `vmap`
-adds the grid) and `solve_batched` (a batch, backend "jax" or "pallas").
+Entry points: `solve_tiled` (one tiled QP; the function the kernel runs), `solve_padded` (the same
+with one tile each), `solve` (one unpadded QP, XLA; `vmap` it), `solve_pallas` (one unpadded QP
+through a grid-less `pallas_call`; `vmap` adds the grid) and `solve_batched` (a batch, backend
+"jax" or "pallas"). `benchmarks/dense_ip_sass.py` measures the kernel's static cost without a GPU.
 """
 
 from __future__ import annotations
 
 import functools
+import itertools
+import operator
 from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jax import lax
+import numpy as np
 
 M_PAD = 16  # padded number of equality rows (Triton's minimum dot dimension)
 NUM_WARPS = 4  # Triton warps per program (one QP); see benchmarks/dense_ip_sass.py
@@ -148,44 +156,65 @@ def _iota(shape, dim):
   return lax.broadcasted_iota(jnp.int32, shape, dim)
 
 
-def sweep_inverse(S: jax.Array, n: int) -> jax.Array:
-  """Inverse of a symmetric positive definite matrix by the in-place Gauss-Jordan sweep operator.
+def sweep_inverse_tiled(S, reals):
+  """Inverse of a symmetric positive definite matrix, given in tiles, by the Gauss-Jordan sweep.
 
   Sweeping pivot k maps S to S̃ with
 
       S̃_kk = −1/d,   S̃_ik = S̃_ki = S_ik / d,   S̃_ij = S_ij − S_ik S_kj / d   (d = S_kk),
 
-  and sweeping every pivot leaves −S⁻¹. The loop is a `fori_loop` over the pivots with a static trip
-  count; column k is read with a masked reduction over an iota (S stays symmetric up to rounding,
-  so row k is taken equal to it), the update is a rank-1 FMA, and `where` sets row/column k, so the
-  routine lowers to Triton (no dynamic indexing). No pivoting: the pivots of an SPD matrix are its
-  Schur complements, > 0.
+  and sweeping every pivot leaves −S⁻¹. Each tile's pivots are a `fori_loop` with a static trip
+  count (its real size). Pivot k's column is read with masked reductions over an iota (down the
+  tiles above and on the diagonal, along the row in the tiles right of it: S is symmetric and only
+  its upper tiles are kept and updated), the update is a rank-1 FMA, and `where` sets row/column k,
+  so the routine lowers to Triton (no dynamic indexing). No pivoting: the pivots of an SPD matrix
+  are its Schur complements, > 0. The tiles only cut the padding (42 = 32 + 10 real of 32 + 16
+  rather than of 64); the arithmetic is that of the plain sweep.
 
   Args:
-    S: (K, K) symmetric; rows and columns ≥ n must be zero except for 1 on the diagonal (padding).
-    n: number of leading pivots to sweep (the real size; a Python int).
+    S: K × K nested sequence of tiles; S[i][j] (t_i, t_j) for i ≤ j is read, S[i][j] for i > j
+      ignored (may be None). Padded rows and columns are zero, except 1 on the diagonal of the
+      diagonal tiles' padding.
+    reals: (K,) real pivots per tile (Python ints); the padding sits at the end of each tile.
 
   Returns:
-    (K, K) S⁻¹, with the identity kept on the padded block.
+    K × K nested tuple: the upper tiles of S⁻¹ (identity on the padding), None below.
   """
-  K = S.shape[0]
-  rows, cols = _iota((K, K), 0), _iota((K, K), 1)
-  idx = _iota((K,), 0)
-  # The padded identity block is never swept; flipping its sign here makes the final negation
-  # return it as +1 (the inverse of the padding).
-  S = jnp.where((rows == cols) & (rows >= n), -S, S)
+  K = len(S)
+  S = [[S[i][j] if i <= j else None for j in range(K)] for i in range(K)]
+  for c in range(K):
+    t = S[c][c].shape[0]
+    rows, cols = _iota((t, t), 0), _iota((t, t), 1)
+    # The padding is never swept; flipping its sign makes the final negation return it as +1.
+    S[c][c] = jnp.where((rows == cols) & (rows >= reals[c]), -S[c][c], S[c][c])
 
-  def pivot(k, S):
-    ek = idx == k
-    col = jnp.sum(jnp.where(ek[None, :], S, 0.0), axis=1)  # S[:, k]
-    dinv = 1.0 / jnp.sum(jnp.where(ek, col, 0.0))  # 1 / S[k, k]
-    u = col * dinv
-    v = jnp.where(ek, -dinv, u)  # new row/column k
-    S = S - u[:, None] * col[None, :]  # one FMA per entry
-    S = jnp.where(ek[:, None], v[None, :], S)
-    return jnp.where(ek[None, :], v[:, None], S)
+  for c in range(K):
+    idx = _iota((S[c][c].shape[0],), 0)
 
-  return -lax.fori_loop(0, n, pivot, S)
+    def pivot(k, S, c=c, idx=idx):
+      ek = idx == k
+      # Entries of column k (= row k) in each tile row i: from S[i][c] (i ≤ c) or S[c][i] (i > c).
+      col = [jnp.sum(jnp.where(ek[None, :], S[i][c], 0.0), axis=1) if i <= c
+             else jnp.sum(jnp.where(ek[:, None], S[c][i], 0.0), axis=0) for i in range(K)]
+      dinv = 1.0 / jnp.sum(jnp.where(ek, col[c], 0.0))  # 1 / S[k, k]
+      u = [ci * dinv for ci in col]
+      v = [jnp.where(ek, -dinv, ui) if i == c else ui for i, ui in enumerate(u)]  # new row/col k
+      S = [[S[i][j] - u[i][:, None] * col[j][None, :] if i <= j else None for j in range(K)]
+           for i in range(K)]
+      for j in range(c, K):  # row k
+        S[c][j] = jnp.where(ek[:, None], v[j][None, :], S[c][j])
+      for i in range(c + 1):  # column k
+        S[i][c] = jnp.where(ek[None, :], v[i][:, None], S[i][c])
+      return S
+
+    S = lax.fori_loop(0, reals[c], pivot, S)
+  return tuple(tuple(-S[i][j] if i <= j else None for j in range(K)) for i in range(K))
+
+
+def sweep_inverse(S: jax.Array, n: int) -> jax.Array:
+  """`sweep_inverse_tiled` of one (K, K) tile: S⁻¹ of an SPD S whose rows/columns ≥ n are padding
+  (zero, 1 on the diagonal), sweeping its n real pivots."""
+  return sweep_inverse_tiled(((S,),), (n,))[0][0]
 
 
 def _step_length(v: jax.Array, dv: jax.Array) -> jax.Array:
@@ -195,103 +224,183 @@ def _step_length(v: jax.Array, dv: jax.Array) -> jax.Array:
   return jnp.minimum(1.0, jnp.min(jnp.where(neg, ratio, 1.0)))
 
 
-def solve_padded(Q: jax.Array, q: jax.Array, A: jax.Array, b: jax.Array, G: jax.Array,
-                 h: jax.Array, *, n: int, m: int, p: int, iterations: int,
-                 dot: Callable[[jax.Array, jax.Array], jax.Array] = xla_dot,
-                 refine: int = 0) -> Result:
-  """One padded QP, `iterations` Mehrotra predictor-corrector steps (see the module docstring).
+def _sum(terms):
+  return functools.reduce(operator.add, terms)
+
+
+def _tmap(f, *tiles):
+  """f applied tile by tile."""
+  return tuple(f(*args) for args in zip(*tiles))
+
+
+def _bmv(M, x):
+  """Tiled M x: M[i][j] (r_i, c_j), x[j] (c_j,) -> (r_i,) per i."""
+  return tuple(_sum(_mv(Mij, xj) for Mij, xj in zip(Mi, x)) for Mi in M)
+
+
+def _bmtv(M, y):
+  """Tiled Mᵀ y: M[i][j] (r_i, c_j), y[i] (r_i,) -> (c_j,) per j."""
+  return tuple(_sum(_mtv(M[i][j], y[i]) for i in range(len(M))) for j in range(len(M[0])))
+
+
+def _qmv(Q, x):
+  """Q x for a symmetric Q given by its upper tiles (Q[i][j] for i ≤ j, None below)."""
+  K = len(Q)
+  return tuple(_sum([_mv(Q[i][j], x[j]) for j in range(i, K)]
+                    + [_mtv(Q[j][i], x[j]) for j in range(i)]) for i in range(K))
+
+
+def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
+                dot: Callable[[jax.Array, jax.Array], jax.Array] = xla_dot,
+                refine: int = 0) -> Result:
+  """One padded QP in tiles, `iterations` Mehrotra predictor-corrector steps (module docstring).
 
   Written only with operations that Pallas' Triton backend lowers (elementwise ops, `where`,
-  reductions, iota, `fori_loop` with a static trip count, and `dot`), so the same function runs
-  under `jax.vmap` in XLA and inside one `pallas_call` program.
+  reductions, iota, `fori_loop` with a static trip count, transposes and `dot`), so the same
+  function runs under `jax.vmap` in XLA and inside one `pallas_call` program. The variables are
+  split into column tiles c (sizes t_c, powers of two ≥ 16) and the inequalities into row tiles r,
+  so that 42 variables cost 32 + 16 rather than 64; one tile each is plain power-of-two padding.
 
   Args:
-    Q: (N, N) symmetric positive definite; padded block = identity, zero elsewhere.
-    q: (N,), zero on padded entries.
-    A: (M, N) with zero padded rows and columns; b: (M,) with zero padded entries.
-    G: (P, N) with zero padded rows and columns; h: (P,) with 1 on padded rows.
-    n, m, p: the real sizes (Python ints).
+    Q: upper tiles of the (symmetric positive definite) Hessian: Q[c][d] (t_c, t_d) for c ≤ d,
+      None for c > d; padded entries zero except 1 on the diagonal.
+    q: tiles q[c] (t_c,), zero on padding.
+    A: column tiles A[c] (M, t_c) of the equalities (zero padded rows/columns); b: (M,).
+    G: tiles G[r][c] (P_r, t_c) (zero padded rows/columns); h: tiles h[r] (P_r,), 1 on padding.
+    n_real: real variables per column tile; p_real: real inequality rows per row tile; m: real
+      equalities (all Python ints; padding at the end of each tile).
     iterations: fixed number of interior point steps (Python int; no early exit).
-    dot: matrix product used for the three matrix-matrix products per step.
+    dot: matrix product for the matrix-matrix products.
     refine: steps of iterative refinement of each Newton solve against the unreduced system.
 
   Returns:
-    `Result` with padded x (N,), s (P,), z (P,), y (M,). Non-finite inputs give non-finite x.
+    `Result` with tuples of padded tiles x[c], s[r], z[r], and y (M,). Non-finite inputs give
+    non-finite x.
   """
-  P, M = G.shape[0], A.shape[0]
-  dtype = Q.dtype
+  nc, nr = len(q), len(h)
+  M = b.shape[0]
+  dtype = b.dtype
+  p = sum(p_real)
   floor = float(jnp.finfo(dtype).eps) ** 0.5
-  real = _iota((P,), 0) < p  # inequality rows that are not padding
+  real = tuple(_iota((hr.shape[0],), 0) < pr for hr, pr in zip(h, p_real))  # not padding
   eq_pad = (_iota((M, M), 0) == _iota((M, M), 1)) & (_iota((M, M), 0) >= m)
-  At = A.T
+  At = tuple(a.T for a in A)
+
+  def hessian(w):
+    """Upper tiles of Q + Gᵀ diag(w) G (w = None: Q + GᵀG)."""
+    H = [[None] * nc for _ in range(nc)]
+    for c in range(nc):
+      for d in range(c, nc):
+        terms = [dot(G[r][c].T if w is None else G[r][c].T * w[r][None, :], G[r][d])
+                 for r in range(nr)]
+        H[c][d] = Q[c][d] + _sum(terms)
+    return H
 
   def schur(H):
     """H⁻¹, A H⁻¹ and F⁻¹ = (A H⁻¹ Aᵀ + I_pad)⁻¹."""
-    Hinv = sweep_inverse(H, n)
-    AHinv = dot(A, Hinv)
-    F = dot(AHinv, At)
+    Hinv = sweep_inverse_tiled(H, n_real)
+    AHinv = tuple(_sum(dot(A[c], Hinv[c][d] if c <= d else Hinv[d][c].T) for c in range(nc))
+                  for d in range(nc))
+    F = _sum(dot(AHinv[d], At[d]) for d in range(nc))
     F = jnp.where(eq_pad, 1.0, F)
     return Hinv, AHinv, sweep_inverse(F, m)
 
+  def a_mv(x):  # A x
+    return _sum(_mv(Ac, xc) for Ac, xc in zip(A, x))
+
+  def a_mtv(y):  # Aᵀ y
+    return tuple(_mtv(Ac, y) for Ac in A)
+
+  def ah_mv(AHinv, x):  # A H⁻¹ x
+    return _sum(_mv(a, xc) for a, xc in zip(AHinv, x))
+
+  def masked_max(v):
+    return functools.reduce(jnp.maximum, [jnp.max(jnp.where(rr, vr, -jnp.inf))
+                                          for rr, vr in zip(real, v)])
+
+  def masked_min(v):
+    return functools.reduce(jnp.minimum, [jnp.min(jnp.where(rr, vr, jnp.inf))
+                                          for rr, vr in zip(real, v)])
+
+  def step_length(v, dv):
+    return functools.reduce(jnp.minimum, [_step_length(a, b) for a, b in zip(v, dv)])
+
   # Initialization (CVXOPT/qpax): x, y minimize ½xᵀQx + qᵀx + ½‖Gx − h‖² s.t. Ax = b; then s and z
   # are G x − h shifted into the positive orthant.
-  Hinv, AHinv, Finv = schur(Q + dot(G.T, G))
-  r = _mtv(G, h) - q
-  y = _mv(Finv, _mv(AHinv, r) - b)
-  x = _mv(Hinv, r - _mtv(A, y))
-  e = _mv(G, x) - h
-  e_max = jnp.max(jnp.where(real, e, -jnp.inf))
-  e_min = jnp.min(jnp.where(real, e, jnp.inf))
-  s = jnp.where(e_max < 0, -e, -e + (1.0 + e_max))
-  z = jnp.where(e_min <= 0, e + (1.0 - e_min), e)
-  s = jnp.where(real, s, 1.0)
-  z = jnp.where(real, z, 0.0)
+  Hinv, AHinv, Finv = schur(hessian(None))
+  r = _tmap(lambda a, qc: a - qc, _bmtv(G, h), q)
+  y = _mv(Finv, ah_mv(AHinv, r) - b)
+  x = _qmv(Hinv, _tmap(lambda a, c: a - c, r, a_mtv(y)))
+  e = _tmap(lambda a, hr: a - hr, _bmv(G, x), h)
+  e_max, e_min = masked_max(e), masked_min(e)
+  s = _tmap(lambda rr, er: jnp.where(rr, jnp.where(e_max < 0, -er, -er + (1.0 + e_max)), 1.0),
+            real, e)
+  z = _tmap(lambda rr, er: jnp.where(rr, jnp.where(e_min <= 0, er + (1.0 - e_min), er), 0.0),
+            real, e)
 
   def step(_, state):
     x, s, z, y = state
-    s = jnp.where(real, jnp.maximum(s, floor), 1.0)
-    z = jnp.where(real, jnp.maximum(z, floor), 0.0)
-    r1 = _mv(Q, x) + q + _mtv(A, y) + _mtv(G, z)
-    r2 = s * z
-    r3 = _mv(G, x) + s - h
-    r4 = _mv(A, x) - b
-    w = z / s
-    H = Q + dot(G.T * w[None, :], G)
-    Hinv, AHinv, Finv = schur(H)
+    s = _tmap(lambda rr, a: jnp.where(rr, jnp.maximum(a, floor), 1.0), real, s)
+    z = _tmap(lambda rr, a: jnp.where(rr, jnp.maximum(a, floor), 0.0), real, z)
+    r1 = _tmap(lambda a, qc, c, d: a + qc + c + d, _qmv(Q, x), q, a_mtv(y), _bmtv(G, z))
+    r2 = _tmap(jnp.multiply, s, z)
+    r3 = _tmap(lambda a, sr, hr: a + sr - hr, _bmv(G, x), s, h)
+    r4 = a_mv(x) - b
+    Hinv, AHinv, Finv = schur(hessian(_tmap(jnp.divide, z, s)))
 
     def newton_once(v1, v2, v3, v4):
-      p1 = v1 + _mtv(G, (z * v3 - v2) / s)
-      dy = _mv(Finv, _mv(AHinv, p1) - v4)
-      dx = _mv(Hinv, p1 - _mtv(A, dy))
-      ds = v3 - _mv(G, dx)
-      dz = (v2 - z * ds) / s
+      t = _tmap(lambda zr, a, c, sr: (zr * a - c) / sr, z, v3, v2, s)
+      p1 = _tmap(jnp.add, v1, _bmtv(G, t))
+      dy = _mv(Finv, ah_mv(AHinv, p1) - v4)
+      dx = _qmv(Hinv, _tmap(jnp.subtract, p1, a_mtv(dy)))
+      ds = _tmap(jnp.subtract, v3, _bmv(G, dx))
+      dz = _tmap(lambda a, zr, d, sr: (a - zr * d) / sr, v2, z, ds, s)
       return dx, ds, dz, dy
 
     def newton(v1, v2, v3, v4):
       dx, ds, dz, dy = newton_once(v1, v2, v3, v4)
       for _ in range(refine):
-        e1 = v1 - (_mv(Q, dx) + _mtv(A, dy) + _mtv(G, dz))
-        e2 = jnp.where(real, v2 - (z * ds + s * dz), 0.0)
-        e3 = v3 - (_mv(G, dx) + ds)
-        e4 = v4 - _mv(A, dx)
+        e1 = _tmap(lambda v, a, c, d: v - (a + c + d), v1, _qmv(Q, dx), a_mtv(dy), _bmtv(G, dz))
+        e2 = _tmap(lambda rr, v, zr, dsr, sr, dzr: jnp.where(rr, v - (zr * dsr + sr * dzr), 0.0),
+                   real, v2, z, ds, s, dz)
+        e3 = _tmap(lambda v, a, d: v - (a + d), v3, _bmv(G, dx), ds)
+        e4 = v4 - a_mv(dx)
         cx, cs, cz, cy = newton_once(e1, e2, e3, e4)
-        dx, ds, dz, dy = dx + cx, ds + cs, dz + cz, dy + cy
+        dx, ds, dz = _tmap(jnp.add, dx, cx), _tmap(jnp.add, ds, cs), _tmap(jnp.add, dz, cz)
+        dy = dy + cy
       return dx, ds, dz, dy
 
+    neg = lambda t: _tmap(jnp.negative, t)
     # Predictor (affine scaling) direction.
-    _, ds_a, dz_a, _ = newton(-r1, -r2, -r3, -r4)
-    alpha_a = jnp.minimum(_step_length(s, ds_a), _step_length(z, dz_a))
-    gap = jnp.sum(r2)
+    _, ds_a, dz_a, _ = newton(neg(r1), neg(r2), neg(r3), -r4)
+    alpha_a = jnp.minimum(step_length(s, ds_a), step_length(z, dz_a))
+    gap = _sum(jnp.sum(a) for a in r2)
     mu = gap / p
-    sigma = (jnp.sum((s + alpha_a * ds_a) * (z + alpha_a * dz_a)) / gap) ** 3
+    sigma = (_sum(jnp.sum((sr + alpha_a * a) * (zr + alpha_a * c))
+                  for sr, a, zr, c in zip(s, ds_a, z, dz_a)) / gap) ** 3
     # Corrector with centering; padded rows keep a zero right-hand side.
-    v2 = jnp.where(real, sigma * mu - ds_a * dz_a - r2, 0.0)
-    dx, ds, dz, dy = newton(-r1, v2, -r3, -r4)
-    alpha = 0.99 * jnp.minimum(_step_length(s, ds), _step_length(z, dz))
-    return x + alpha * dx, s + alpha * ds, z + alpha * dz, y + alpha * dy
+    v2 = _tmap(lambda rr, a, c, d: jnp.where(rr, sigma * mu - a * c - d, 0.0), real, ds_a, dz_a, r2)
+    dx, ds, dz, dy = newton(neg(r1), v2, neg(r3), -r4)
+    alpha = 0.99 * jnp.minimum(step_length(s, ds), step_length(z, dz))
+    upd = lambda v, dv: _tmap(lambda a, c: a + alpha * c, v, dv)
+    return upd(x, dx), upd(s, ds), upd(z, dz), y + alpha * dy
 
   x, s, z, y = lax.fori_loop(0, iterations, step, (x, s, z, y))
   return Result(x, s, z, y)
+
+
+def solve_padded(Q: jax.Array, q: jax.Array, A: jax.Array, b: jax.Array, G: jax.Array,
+                 h: jax.Array, *, n: int, m: int, p: int, iterations: int,
+                 dot: Callable[[jax.Array, jax.Array], jax.Array] = xla_dot,
+                 refine: int = 0) -> Result:
+  """`solve_tiled` with a single tile: Q (N, N), q (N,), A (M, N), b (M,), G (P, N), h (P,).
+
+  Padding as in `pad_qp` (padded Q block = identity, h = 1 on padded rows, zeros elsewhere);
+  n, m, p are the real sizes. Returns the padded x (N,), s (P,), z (P,), y (M,).
+  """
+  res = solve_tiled(((Q,),), (q,), (A,), b, ((G,),), (h,), n_real=(n,), p_real=(p,), m=m,
+                    iterations=iterations, dot=dot, refine=refine)
+  return Result(res.x[0], res.s[0], res.z[0], res.y)
 
 
 def pad_qp(Q, q, A, b, G, h, sizes=None):
@@ -319,27 +428,117 @@ def pad_qp(Q, q, A, b, G, h, sizes=None):
   return padded, (n, m, p)
 
 
-def _unpad(res: Result, n: int, m: int, p: int) -> Result:
-  return Result(res.x[..., :n], res.s[..., :p], res.z[..., :p], res.y[..., :m])
+TILINGS = ("split", "pow2")
+TILING = "split"  # default: tiles (32, 16) for 42 variables, (64, 16) for 72 inequalities
 
 
-def solve(Q, q, A, b, G, h, iterations: int, *, sizes=None, refine: int = 0,
-          dot_precision: str = "ieee") -> Result:
-  """One unpadded QP in XLA (pads, runs `solve_padded` with `xla_dot`, unpads). `vmap` it."""
-  padded, (n, m, p) = pad_qp(Q, q, A, b, G, h, sizes)
-  res = solve_padded(*padded, n=n, m=m, p=p, iterations=iterations, refine=refine,
-                     dot=_dot_for(dot_precision, pallas=False, interpret=False))
-  return _unpad(res, n, m, p)
+def tile_sizes(k: int, tiling: str = TILING, max_tiles: int = 3) -> tuple[int, ...]:
+  """Power-of-two tiles (≥ 16, non-increasing) that cover k.
+
+  "pow2": one tile, the next power of two. "split": the fewest padded entries, then the fewest
+  tiles, with at most `max_tiles` tiles, each holding at least one real entry (42 -> (32, 16),
+  72 -> (64, 16), 44 -> (32, 16), 28 -> (32,), 6 -> (16,)).
+  """
+  if tiling == "pow2":
+    return (_next_pow2(k),)
+  if tiling != "split":
+    raise ValueError(f"unknown tiling {tiling!r}; expected one of {TILINGS}")
+  powers = [16 << i for i in range(12) if (16 << i) < 2 * max(k, 16)]
+  best = None
+  for count in range(1, max_tiles + 1):
+    for tiles in itertools.combinations_with_replacement(sorted(powers, reverse=True), count):
+      if sum(tiles) >= k and sum(tiles[:-1]) < k:
+        key = (sum(tiles), count)
+        if best is None or key < best[0]:
+          best = (key, tiles)
+  return best[1]
 
 
-def _kernel(Q_ref, q_ref, A_ref, b_ref, G_ref, h_ref, x_ref, s_ref, z_ref, y_ref, *, n, m, p,
-            iterations, refine, dot):
-  res = solve_padded(Q_ref[...], q_ref[...], A_ref[...], b_ref[...], G_ref[...], h_ref[...],
-                     n=n, m=m, p=p, iterations=iterations, dot=dot, refine=refine)
-  x_ref[...] = res.x
-  s_ref[...] = res.s
-  z_ref[...] = res.z
-  y_ref[...] = res.y
+def _reals(tiles, k):
+  """Real entries per tile when k entries fill the tiles in order."""
+  offsets = np.cumsum((0,) + tuple(tiles))[:-1]
+  return tuple(int(min(t, max(0, k - o))) for t, o in zip(tiles, offsets))
+
+
+class Layout(NamedTuple):
+  """Static tiling of one QP: column tiles of the variables, row tiles of the inequalities."""
+
+  n_tiles: tuple
+  p_tiles: tuple
+  M: int
+  n: int
+  m: int
+  p: int
+
+  @property
+  def n_real(self):
+    return _reals(self.n_tiles, self.n)
+
+  @property
+  def p_real(self):
+    return _reals(self.p_tiles, self.p)
+
+
+def layout_for(n: int, m: int, p: int, tiling: str = TILING, sizes=None) -> Layout:
+  """The `Layout` of an (n, m, p) QP: `sizes` = (N, M, P) forces one tile each."""
+  if sizes is not None:
+    N, M, P = sizes
+    if N < n or M < m or P < p:
+      raise ValueError(f"padded sizes {(N, M, P)} smaller than the QP's {(n, m, p)}")
+    return Layout((N,), (P,), M, n, m, p)
+  return Layout(tile_sizes(n, tiling), tile_sizes(p, tiling), _next_pow2(m, M_PAD), n, m, p)
+
+
+def tile_qp(Q, q, A, b, G, h, layout: Layout):
+  """Pads one QP (leading batch axes allowed) and cuts it into the tiles of `layout`.
+
+  Returns:
+    (Q, q, A, b, G, h) as `solve_tiled` takes them (Q: upper tiles only).
+  """
+  (Qp, qp, Ap, bp, Gp, hp), _ = pad_qp(Q, q, A, b, G, h, (sum(layout.n_tiles), layout.M,
+                                                           sum(layout.p_tiles)))
+  no = np.cumsum((0,) + layout.n_tiles)
+  po = np.cumsum((0,) + layout.p_tiles)
+  nc, nr = len(layout.n_tiles), len(layout.p_tiles)
+  cols = lambda c: slice(int(no[c]), int(no[c + 1]))
+  rows = lambda r: slice(int(po[r]), int(po[r + 1]))
+  Qt = tuple(tuple(Qp[..., cols(c), cols(d)] if c <= d else None for d in range(nc))
+             for c in range(nc))
+  qt = tuple(qp[..., cols(c)] for c in range(nc))
+  At = tuple(Ap[..., :, cols(c)] for c in range(nc))
+  Gt = tuple(tuple(Gp[..., rows(r), cols(c)] for c in range(nc)) for r in range(nr))
+  ht = tuple(hp[..., rows(r)] for r in range(nr))
+  return Qt, qt, At, bp, Gt, ht
+
+
+def _untile(res: Result, layout: Layout) -> Result:
+  """Concatenates the tiles and drops the padding."""
+  cat = lambda t: t[0] if len(t) == 1 else jnp.concatenate(t, axis=-1)
+  return Result(cat(res.x)[..., :layout.n], cat(res.s)[..., :layout.p],
+                cat(res.z)[..., :layout.p], res.y[..., :layout.m])
+
+
+def _solver(layout: Layout, iterations: int, refine: int, dot):
+  return functools.partial(solve_tiled, n_real=layout.n_real, p_real=layout.p_real, m=layout.m,
+                           iterations=iterations, refine=refine, dot=dot)
+
+
+def solve(Q, q, A, b, G, h, iterations: int, *, tiling: str = TILING, sizes=None,
+          refine: int = 0, dot_precision: str = "ieee") -> Result:
+  """One unpadded QP in XLA (tiles, runs `solve_tiled`, untiles). `vmap` it.
+
+  Options as in `solve_batched`.
+  """
+  layout = layout_for(Q.shape[-1], A.shape[-2], G.shape[-2], tiling, sizes)
+  fn = _solver(layout, iterations, refine, _dot_for(dot_precision, pallas=False, interpret=False))
+  return _untile(fn(*tile_qp(Q, q, A, b, G, h, layout)), layout)
+
+
+def _kernel(*refs, treedef, n_in, solver):
+  data = jax.tree.unflatten(treedef, [r[...] for r in refs[:n_in]])
+  res = solver(*data)
+  for ref, value in zip(refs[n_in:], jax.tree.leaves(res)):
+    ref[...] = value
 
 
 def _compiler_params(num_warps):
@@ -349,39 +548,40 @@ def _compiler_params(num_warps):
   return plt.CompilerParams(num_warps=num_warps, num_stages=1)
 
 
-def _pallas_call(padded, real, iterations, *, batched, interpret, num_warps, refine,
+def _pallas_call(tiles, layout, iterations, *, batched, interpret, num_warps, refine,
                  dot_precision):
+  """One `pallas_call` on the tiled QP(s): grid (B,) if batched, else a single program."""
   from jax.experimental import pallas as pl
-  n, m, p = real
-  Qp, qp, Ap, bp, Gp, hp = padded
-  N, M, P = Qp.shape[-1], Ap.shape[-2], Gp.shape[-2]
-  kernel = functools.partial(_kernel, n=n, m=m, p=p, iterations=iterations, refine=refine,
-                             dot=_dot_for(dot_precision, pallas=True, interpret=interpret))
-  dtype = Qp.dtype
+  interpret = jax.default_backend() != "gpu" if interpret is None else interpret
+  solver = _solver(layout, iterations, refine,
+                   _dot_for(dot_precision, pallas=True, interpret=interpret))
+  leaves, treedef = jax.tree.flatten(tiles)
+  nc, nr = len(layout.n_tiles), len(layout.p_tiles)
+  out_sizes = list(layout.n_tiles) + list(layout.p_tiles) * 2 + [layout.M]
+  dtype = leaves[0].dtype
+  kernel = functools.partial(_kernel, treedef=treedef, n_in=len(leaves), solver=solver)
+  params = dict(interpret=interpret, compiler_params=_compiler_params(num_warps))
   if batched:
-    B = Qp.shape[0]
-    mat = lambda r, c: pl.BlockSpec((None, r, c), lambda i: (i, 0, 0))
-    vec = lambda r: pl.BlockSpec((None, r), lambda i: (i, 0))
-    out_shape = [jax.ShapeDtypeStruct((B, k), dtype) for k in (N, P, P, M)]
-    call = pl.pallas_call(
-        kernel, out_shape=out_shape, grid=(B,),
-        in_specs=[mat(N, N), vec(N), mat(M, N), vec(M), mat(P, N), vec(P)],
-        out_specs=[vec(N), vec(P), vec(P), vec(M)],
-        interpret=interpret, compiler_params=_compiler_params(num_warps),
-        name="dense_ip_batched")
+    B = leaves[0].shape[0]
+
+    def spec(shape):  # one QP's block: squeeze the batch axis
+      zeros = (0,) * (len(shape) - 1)
+      return pl.BlockSpec((None,) + tuple(shape[1:]), lambda i: (i,) + zeros)
+
+    out_shape = [jax.ShapeDtypeStruct((B, k), dtype) for k in out_sizes]
+    call = pl.pallas_call(kernel, out_shape=out_shape, grid=(B,),
+                          in_specs=[spec(a.shape) for a in leaves],
+                          out_specs=[spec(o.shape) for o in out_shape],
+                          name="dense_ip_batched", **params)
   else:
-    out_shape = [jax.ShapeDtypeStruct((k,), dtype) for k in (N, P, P, M)]
-    call = pl.pallas_call(kernel, out_shape=out_shape, interpret=interpret,
-                          compiler_params=_compiler_params(num_warps), name="dense_ip")
-  return Result(*call(Qp, qp, Ap, bp, Gp, hp))
+    out_shape = [jax.ShapeDtypeStruct((k,), dtype) for k in out_sizes]
+    call = pl.pallas_call(kernel, out_shape=out_shape, name="dense_ip", **params)
+  out = call(*leaves)
+  return Result(tuple(out[:nc]), tuple(out[nc:nc + nr]), tuple(out[nc + nr:nc + 2 * nr]), out[-1])
 
 
-def _default_interpret(interpret):
-  return jax.default_backend() != "gpu" if interpret is None else interpret
-
-
-def solve_pallas(Q, q, A, b, G, h, iterations: int, *, sizes=None, interpret=None,
-                 num_warps: int | None = NUM_WARPS, refine: int = 0,
+def solve_pallas(Q, q, A, b, G, h, iterations: int, *, tiling: str = TILING, sizes=None,
+                 interpret=None, num_warps: int | None = NUM_WARPS, refine: int = 0,
                  dot_precision: str = "ieee") -> Result:
   """One unpadded QP through a grid-less `pallas_call` (one program).
 
@@ -389,42 +589,42 @@ def solve_pallas(Q, q, A, b, G, h, iterations: int, *, sizes=None, interpret=Non
   program per QP, so a controller written for one QP gets the fused batched solve. Called alone it
   launches a single program (no use on a GPU). Options as in `solve_batched`.
   """
-  padded, real = pad_qp(Q, q, A, b, G, h, sizes)
-  res = _pallas_call(padded, real, iterations, batched=False,
-                     interpret=_default_interpret(interpret), num_warps=num_warps, refine=refine,
+  layout = layout_for(Q.shape[-1], A.shape[-2], G.shape[-2], tiling, sizes)
+  res = _pallas_call(tile_qp(Q, q, A, b, G, h, layout), layout, iterations, batched=False,
+                     interpret=interpret, num_warps=num_warps, refine=refine,
                      dot_precision=dot_precision)
-  return _unpad(res, *real)
+  return _untile(res, layout)
 
 
 def solve_batched(Q, q, A, b, G, h, iterations: int, backend: str = "jax", interpret=None, *,
-                  sizes=None, num_warps: int | None = NUM_WARPS, refine: int = 0,
-                  dot_precision: str = "ieee") -> Result:
+                  tiling: str = TILING, sizes=None, num_warps: int | None = NUM_WARPS,
+                  refine: int = 0, dot_precision: str = "ieee") -> Result:
   """A batch of QPs: Q (B, n, n), q (B, n), A (B, m, n), b (B, m), G (B, p, n), h (B, p).
 
   Args:
     iterations: fixed number of interior point steps (Python int).
-    backend: "jax" (`vmap` of `solve_padded` in XLA; CPU and the GPU reference) or "pallas" (one
+    backend: "jax" (`vmap` of `solve_tiled` in XLA; CPU and the GPU reference) or "pallas" (one
       `pallas_call` with grid (B,), one QP per program, all iterations fused in one launch).
     interpret: run the Pallas kernel in interpret mode (None: off-GPU only). Ignored for "jax".
-    sizes: padded (N, M, P), default `padded_sizes(n, m, p)`.
+    tiling: "split" (power-of-two tiles with the least padding, e.g. 32 + 16 for 42 variables) or
+      "pow2" (one tile each: n, p padded to the next power of two).
+    sizes: (N, M, P) forces one tile each of these sizes (overrides `tiling`).
     num_warps: Triton warps per program (None: Triton's default, 4).
     refine: iterative refinement steps per Newton solve (measured: no gain on the WBC's QPs).
-    dot_precision: "ieee" (float32 FMA products, the default) or "tf32x3" (the three matrix
-      products per step on tensor cores as 3 TF32 passes, ≈ float32 accuracy; emulated off-GPU).
+    dot_precision: "ieee" (float32 FMA products, the default) or "tf32x3" (the matrix products on
+      tensor cores as 3 TF32 passes, ≈ float32 accuracy; emulated off-GPU).
 
   Returns:
     `Result` with unpadded (B, ·) arrays.
   """
-  padded, real = pad_qp(Q, q, A, b, G, h, sizes)
+  layout = layout_for(Q.shape[-1], A.shape[-2], G.shape[-2], tiling, sizes)
+  tiles = tile_qp(Q, q, A, b, G, h, layout)
   if backend == "jax":
-    fn = functools.partial(solve_padded, n=real[0], m=real[1], p=real[2], iterations=iterations,
-                           refine=refine, dot=_dot_for(dot_precision, pallas=False,
-                                                       interpret=False))
-    res = jax.vmap(fn)(*padded)
+    dot = _dot_for(dot_precision, pallas=False, interpret=False)
+    res = jax.vmap(_solver(layout, iterations, refine, dot))(*tiles)
   elif backend == "pallas":
-    res = _pallas_call(padded, real, iterations, batched=True,
-                       interpret=_default_interpret(interpret), num_warps=num_warps, refine=refine,
-                       dot_precision=dot_precision)
+    res = _pallas_call(tiles, layout, iterations, batched=True, interpret=interpret,
+                       num_warps=num_warps, refine=refine, dot_precision=dot_precision)
   else:
     raise ValueError(f"unknown backend {backend!r}; expected 'jax' or 'pallas'")
-  return _unpad(res, *real)
+  return _untile(res, layout)
