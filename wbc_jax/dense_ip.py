@@ -601,6 +601,8 @@ def solve_batched(Q, q, A, b, G, h, iterations: int, backend: str = "jax", inter
                   refine: int = 0, dot_precision: str = "ieee") -> Result:
   """A batch of QPs: Q (B, n, n), q (B, n), A (B, m, n), b (B, m), G (B, p, n), h (B, p).
 
+  The "pallas" backend is meant for float32 on a GPU (Triton); "jax" takes any float dtype.
+
   Args:
     iterations: fixed number of interior point steps (Python int).
     backend: "jax" (`vmap` of `solve_tiled` in XLA; CPU and the GPU reference) or "pallas" (one
