@@ -1,4 +1,6 @@
-"""Learning curves from `train.run` metrics: success, return and episode length vs env steps.
+"""Learning curves from `train.run` metrics vs env steps: success (training episodes as a line,
+evaluations of the mean action, `--set num_evals=N`, as dots), episode length, and the supervised
+error |mean - (tau* - tau_b)|.
 
     python benchmarks/plot_learning.py LABEL=runs/bor/metrics.jsonl [LABEL=...] --out docs/curve.png
 """
@@ -14,7 +16,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 def load(path):
   rows = [json.loads(l) for l in open(path) if l.strip()]
-  return [r for r in rows if r.get("episode/return") is not None]
+  evals = [r for r in rows if r.get("eval/success") is not None]
+  return [r for r in rows if r.get("episode/return") is not None], evals
 
 
 def main():
@@ -24,18 +27,24 @@ def main():
   ap.add_argument("--title", default="")
   args = ap.parse_args()
   fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+  names = ("success", "episode length (control steps)", "supervised error (N·m, mean |.|)")
   for spec in args.runs:
     label, path = spec.split("=", 1)
-    rows = load(path)
+    rows, evals = load(path)
     x = [r["env_steps"] / 1e6 for r in rows]
-    for ax, key, name in zip(axes, ("episode/success", "episode/return", "episode/length"),
-                             ("success (share of finished episodes)", "episode return",
-                              "episode length (control steps)")):
-      ax.plot(x, [r[key] for r in rows], label=label)
-      ax.set_xlabel("env steps (millions)")
-      ax.set_title(name, fontsize=10)
-      ax.grid(alpha=0.3)
-  axes[0].legend()
+    line, = axes[0].plot(x, [r["episode/success"] for r in rows], label=f"{label} (training)")
+    if evals:
+      axes[0].plot([r["eval/env_steps"] / 1e6 for r in evals], [r["eval/success"] for r in evals],
+                   "o--", color=line.get_color(), label=f"{label} (eval, 5 s)")
+    axes[1].plot(x, [r["episode/length"] for r in rows], color=line.get_color(), label=label)
+    axes[2].plot(x, [r.get("policy/sup_error") for r in rows], color=line.get_color(),
+                 label=label)
+  for ax, name in zip(axes, names):
+    ax.set_xlabel("env steps (millions)")
+    ax.set_title(name, fontsize=10)
+    ax.grid(alpha=0.3)
+  axes[0].legend(fontsize=7)
+  axes[1].legend(fontsize=7)
   if args.title:
     fig.suptitle(args.title, fontsize=10)
   fig.tight_layout()

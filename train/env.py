@@ -66,6 +66,7 @@ class EnvConfig:
   fall_height: float = 0.6  # share of the home base height
   terrain_roughness: float = 0.0  # m std of a heightfield; 0 = flat plane (the paper's table)
   randomize_model: bool = True
+  qp_solver: str = "qpax"  # the WBC's QP solver for base and oracle (`wbc_jax.qp.SOLVERS`)
 
   @property
   def episode_length(self) -> int:
@@ -134,7 +135,8 @@ class BipedEnv:
     self.rewards = rewards
     self.mj_model = self.robot.mj_model
     self.mjx_model = mjx.put_model(self.mj_model)
-    self.walker = W.WalkingController.for_robot(self.robot)
+    self.walker = W.WalkingController.for_robot(self.robot,
+                                                wbc_overrides={"qp_solver": config.qp_solver})
     m = self.mj_model
     self._qadr = jnp.array(self.walker.wbc_cfg.actuated_qpos)
     self._dadr = jnp.array(self.walker.wbc_cfg.actuated_dofs)
