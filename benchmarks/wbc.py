@@ -1,7 +1,7 @@
 """Whole-body QP: accuracy on states sampled from walking, batched throughput, single-solve latency.
 
     python benchmarks/wbc.py --robots kangaroo,h1_2,bruce --batches 1024,4096,16384 \
-        --states 1000 [--iterations 20] [--solver qpax,dense,pallas] [--out table.md]
+        --states 1000 [--iterations 10,15,20] [--solver qpax,dense,pallas] [--out table.md]
 
 For each robot it
   1. walks 10 s in C MuJoCo with the controller and samples `--states` control ticks
@@ -149,7 +149,8 @@ def main():
   ap.add_argument("--robots", default="kangaroo,h1_2,bruce")
   ap.add_argument("--batches", default="1,1024,4096")
   ap.add_argument("--states", type=int, default=1000)
-  ap.add_argument("--iterations", type=int, default=None, help="override the solver budget")
+  ap.add_argument("--iterations", default=None,
+                  help="override the solver budget (a comma list runs each, on the same states)")
   ap.add_argument("--ref-iterations", type=int, default=None,
                   help="budget of the float64 qpax reference (default: the same as the solvers')")
   ap.add_argument("--solver", default="qpax",
@@ -170,10 +171,11 @@ def main():
   acc_lines = ["| robot | solver | iters | ref iters | states | f32 fallbacks | max rel err | "
                "p99 | mean | PIQP vs qpax f64 |", "|---|---|---|---|---|---|---|---|---|---|"]
   lat_lines = ["| robot | solver | f32 batch-1 ms | PIQP ms (setup+solve) |", "|---|---|---|---|"]
-  for name in args.robots.split(","):
-    robot, cfg, dyn, ref = sample_states(name, args.states)
-    if args.iterations:
-      cfg = dataclasses.replace(cfg, iterations=args.iterations)
+  budgets = [int(x) for x in args.iterations.split(",")] if args.iterations else [None]
+  for name, budget in [(r, b) for r in args.robots.split(",") for b in budgets]:
+    if budget == budgets[0]:  # sample once per robot
+      robot, cfg0, dyn, ref = sample_states(name, args.states)
+    cfg = cfg0 if budget is None else dataclasses.replace(cfg0, iterations=budget)
     ref_cfg = dataclasses.replace(cfg, iterations=args.ref_iterations or cfg.iterations)
     nvars = robot.nv + 3 * robot.contact_site_ids.size
     tau64, fallback64, piqp_err = reference64(ref_cfg, dyn, ref,
