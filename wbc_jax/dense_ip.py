@@ -212,8 +212,10 @@ def sweep_inverse_tiled(S, reals):
 
 
 def sweep_inverse(S: jax.Array, n: int) -> jax.Array:
-  """`sweep_inverse_tiled` of one (K, K) tile: S⁻¹ of an SPD S whose rows/columns ≥ n are padding
-  (zero, 1 on the diagonal), sweeping its n real pivots."""
+  """S⁻¹ of one SPD (K, K) tile by `sweep_inverse_tiled`.
+
+  Rows and columns ≥ n are padding (zero, 1 on the diagonal); the n real pivots are swept.
+  """
   return sweep_inverse_tiled(((S,),), (n,))[0][0]
 
 
