@@ -95,3 +95,14 @@ def test_auto_reset_continues_the_env_key_so_episodes_differ():
   episodes = np.reshape(noise, (3, 3))
   assert not np.allclose(episodes[0], episodes[1])
   assert not np.allclose(episodes[1], episodes[2])
+
+
+def test_training_step_compiles_once():
+  """The first update must see the same (committed) argument shardings as the later ones; an
+  uncommitted initial state used to cost a second full compile (49 s on an H200)."""
+  env = envs.make("point_mass_oracle", residual=True)
+  cfg = ppo_lib.make_config("bor", num_envs=4, unroll_length=4, num_minibatches=2,
+                            episode_length=20, num_timesteps=4 * 4 * 3, **TINY)
+  result = ppo_lib.train(env, cfg)
+  assert len(result.metrics) == 3
+  assert result.ppo.training_step._cache_size() == 1

@@ -526,7 +526,12 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
   if num_shards == 1:
     training_step = jax.jit(make_training_step(
         unroll, lambda r: r, lambda r, k: shuffle_minibatches(r, k, cfg.num_minibatches)))
-    return PPO(nets, train_env, optimizer, init, reset, unroll, training_step)
+    # `init` and `reset` are jitted (op-by-op they would compile hundreds of tiny programs, which
+    # costs minutes on a GPU), and `place` commits a state to the device: the first update then
+    # sees the same argument shardings as every later one and compiles once.
+    device = jax.devices()[0]
+    return PPO(nets, train_env, optimizer, jax.jit(init), jax.jit(reset), unroll, training_step,
+               place=lambda ts: jax.device_put(ts, device))
   return _data_parallel(PPO(nets, train_env, optimizer, init, reset, unroll, None), cfg,
                         devices, make_training_step)
 
@@ -583,8 +588,9 @@ def _data_parallel(ppo: PPO, cfg: PPOConfig, devices: Sequence[Any],
       return jax.make_array_from_callback(x.shape, replicated, lambda index: x[index])
     return jax.tree.map(put, ts)
 
-  # Eager init, as on one device (bit-identical initial params), then replicated.
-  return ppo._replace(init=lambda key: place(ppo.init(key)),
+  # The jitted init of one device (bit-identical initial params), then replicated.
+  init_jit = jax.jit(ppo.init)
+  return ppo._replace(init=lambda key: place(init_jit(key)),
                       reset=lambda key: reset_jit(np.asarray(key)), unroll=ppo.unroll,
                       training_step=training_step, mesh=mesh, place=place)
 
@@ -689,10 +695,12 @@ def train(env, cfg: PPOConfig, *, initial_state: Optional[TrainingState] = None,
     `TrainResult`.
   """
   ppo = ppo or make_ppo(env, cfg)
-  ts = (ppo.place(initial_state) if initial_state is not None
-        else ppo.init(jax.random.PRNGKey(cfg.seed)))
+  ts = ppo.place(initial_state if initial_state is not None
+                 else ppo.init(jax.random.PRNGKey(cfg.seed)))
   reset_key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), int(ts.update_steps))
   rs = ppo.reset(reset_key)
+  if ppo.mesh is None:
+    rs = jax.device_put(rs, jax.devices()[0])
   tracker = EpisodeTracker()
   history = []
   last_saved = int(ts.update_steps)
