@@ -103,6 +103,10 @@ def test_training_step_compiles_once():
   env = envs.make("point_mass_oracle", residual=True)
   cfg = ppo_lib.make_config("bor", num_envs=4, unroll_length=4, num_minibatches=2,
                             episode_length=20, num_timesteps=4 * 4 * 3, **TINY)
-  result = ppo_lib.train(env, cfg)
+  ppo = ppo_lib.make_ppo(env, cfg)
+  # A restored state arrives committed to a device while the fresh env state may not be: the mix
+  # is what made the second update recompile.
+  restored = jax.device_put(jax.device_get(ppo.init(jax.random.PRNGKey(0))), jax.devices()[0])
+  result = ppo_lib.train(env, cfg, initial_state=restored, ppo=ppo)
   assert len(result.metrics) == 3
   assert result.ppo.training_step._cache_size() == 1
