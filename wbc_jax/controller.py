@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import mjx_dcm
 from wbc_jax import qp as qplib
 
 GRAVITY = 9.81
@@ -150,12 +151,30 @@ def rotation_error(R_des, R):
   return jnp.stack([S[2, 1], S[0, 2], S[1, 0]])
 
 
+class _DCMGains(NamedTuple):
+  """The fields of `mjx_dcm.PlannerConfig` that `mjx_dcm.dcm_control` reads (unit mass)."""
+
+  b: float
+  k_xi: float
+  mass: float = 1.0
+
+
 def dcm_law(com, com_vel, dcm_ref, vrp_ref, b, k_xi):
-  """Eqs. (1), (4), (5): measured DCM, commanded VRP, and the CoM acceleration F/m."""
+  """Eqs. (1), (4), (5): measured DCM, commanded VRP, and the CoM acceleration F/m.
+
+  ξ = x + b ẋ (eq. 1); the law itself is the planner package's `mjx_dcm.dcm_control`
+  (eqs. 4-5), evaluated at unit mass so that its force is the acceleration.
+  """
   xi = com + b * com_vel  # eq. (1)
-  v = vrp_ref + (1.0 + b * k_xi) * (xi - dcm_ref)  # eq. (4)
-  acc = (com - v) / b**2  # eq. (5) divided by m
+  v, acc = mjx_dcm.dcm_control(_DCMReferences(dcm_ref, vrp_ref), xi, com, _DCMGains(b, k_xi))
   return xi, v, acc
+
+
+class _DCMReferences(NamedTuple):
+  """ξ_ref and v_ref, the two reference fields `mjx_dcm.dcm_control` reads."""
+
+  dcm: jax.Array
+  vrp: jax.Array
 
 
 def build_qp(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
