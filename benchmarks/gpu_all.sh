@@ -1,10 +1,32 @@
 #!/usr/bin/env bash
-# One GPU session's benchmarks: planner, WBC, env. Tables go to $OUT (default ./bench_out).
+# The GPU measurements still owed, in the order to run them (each fits one 10-minute device call):
+#   PART=qp    WBC throughput and float32 error, qpax against the fused Pallas kernel (issue 4)
+#   PART=env   env throughput with the faster solver, at 4096 envs (issue 5)
+#   PART=bor   BOR on Kangaroo to 3M steps with evaluations (issue 6)
+#   PART=il / PART=resrl   the other two learning curves (issue 6)
+# Tables and metrics go to $OUT (default ./bench_out).
 set -u
 OUT=${OUT:-bench_out}; mkdir -p "$OUT"
-export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
-nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$OUT/gpu.txt"
-python3 -c "import jax; print(jax.__version__, jax.devices())" | tee -a "$OUT/gpu.txt"
-timeout ${T_PLANNER:-150} python3 benchmarks/planner.py --robot h1_2 --batch 1,1024,16384 --out "$OUT/planner.md" 2>&1 | grep -v warp | tail -15
-timeout ${T_WBC:-200} python3 benchmarks/wbc.py --robots ${WBC_ROBOTS:-h1_2,kangaroo,bruce} --batches 1,1024,4096,16384 --states ${WBC_STATES:-300} --no-piqp --out "$OUT/wbc.md" 2>&1 | grep -v warp | tail -25
-timeout ${T_ENV:-220} python3 benchmarks/env.py --robots ${ENV_ROBOTS:-h1_2} --batches ${ENV_BATCHES:-1024,4096,16384} --out "$OUT/env.md" 2>&1 | grep -v warp | tail -10
+PART=${PART:-qp}
+export PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
+case "$PART" in
+  qp)
+    timeout ${T_WBC:-400} python3 benchmarks/wbc.py --robots ${WBC_ROBOTS:-h1_2,kangaroo,bruce} \
+      --batches 1024,4096,16384 --states ${WBC_STATES:-300} --no-piqp --repeats 5 \
+      --solver ${SOLVERS:-pallas,qpax,dense} --out "$OUT/wbc.md" 2>&1 | grep "^|\|Device\|rror" ;;
+  env)
+    timeout ${T_ENV:-500} python3 benchmarks/env.py --robots ${ENV_ROBOTS:-h1_2} \
+      --batches ${ENV_BATCHES:-4096} --repeats 3 --solver ${SOLVER:-pallas} \
+      --out "$OUT/env.md" 2>&1 | grep "^|\|Device\|rror" ;;
+  bor|il|resrl)
+    # Runs under /tmp (checkpoints are large); metrics, config and export are copied to $OUT.
+    timeout ${T_RUN:-540} python3 -m train.run --robot kangaroo --method "$PART" --num-envs 512 \
+      --num-timesteps ${STEPS:-3000000} --out "/tmp/runs/$PART" --set num_evals=${EVALS:-4} \
+      ${EXTRA:-} > "$OUT/$PART.log" 2>&1
+    mkdir -p "$OUT/$PART"
+    cp "/tmp/runs/$PART/metrics.jsonl" "/tmp/runs/$PART/config.json" "$OUT/$PART/"
+    cp -r "/tmp/runs/$PART/export" "$OUT/$PART/" 2>/dev/null
+    grep "eval@" "$OUT/$PART.log" | cut -c1-60,200-400; tail -2 "$OUT/$PART.log" | cut -c1-300 ;;
+  *) echo "unknown PART=$PART" >&2; exit 2 ;;
+esac
