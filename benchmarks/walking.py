@@ -1,6 +1,7 @@
 """Walking targets of the WBC issue: every robot, five commands, 10 s each, one backend.
 
-    python benchmarks/walking.py --backend mujoco [--robots kangaroo,h1_2,bruce] [--out table.md]
+    python benchmarks/walking.py --backend mujoco [--robots kangaroo,h1_2,bruce] [--out table.md] \
+        [--iterations N] [--solver qpax|dense|pallas]
 
 Prints a markdown table: fell, survived, mean/max DCM error, mean foot error, achieved vs commanded
 velocity, QP fallbacks and torque saturation.
@@ -27,12 +28,16 @@ def main():
   ap.add_argument("--seconds", type=float, default=10.0)
   ap.add_argument("--out")
   ap.add_argument("--jsonl")
+  ap.add_argument("--iterations", type=int, help="override the WBC's QP iteration budget")
+  ap.add_argument("--solver", help="override the WBC's QP solver")
   args = ap.parse_args()
+  wbc = {k: v for k, v in (("iterations", args.iterations), ("qp_solver", args.solver))
+         if v is not None}
   lines = ["| robot | command | fell | survived s | DCM mean cm | DCM max cm | foot cm | v achieved "
            "| v commanded | fallbacks | saturation |", "|" + "---|" * 11]
   for robot in args.robots.split(","):
     for label, cmd in COMMANDS.items():
-      r = walk.walk(robot, cmd, args.seconds, args.backend)
+      r = walk.walk(robot, cmd, args.seconds, args.backend, wbc_overrides=wbc or None)
       if args.jsonl:
         with open(args.jsonl, "a") as f:
           f.write(json.dumps(r) + "\n")
@@ -45,7 +50,8 @@ def main():
   print(table)
   if args.out:
     with open(args.out, "w") as f:
-      f.write(f"Backend: {args.backend}, {args.seconds} s per run.\n\n{table}\n")
+      f.write(f"Backend: {args.backend}, {args.seconds} s per run, WBC overrides {wbc}.\n\n"
+              f"{table}\n")
 
 
 if __name__ == "__main__":
