@@ -393,13 +393,14 @@ def _quat_to_mat(q):
 
 
 # Training defaults for the bipeds: 10 s episodes (2000 control steps), rewards of Table III
-# (up to ~31 per step) scaled so that the critic's targets stay O(10), and a residual that starts small
-# (std = e^-3.5 ≈ 3% of each torque limit) so that early exploration does not topple the base.
-# The paper trains one env with many gradient steps per sample; with hundreds of envs we keep
-# that ratio up with 16 epochs of 4 minibatches (64 Adam steps per rollout) and a larger step
-# size. The std is capped at 5% of each torque limit: the NLL of eq. 8 sets it to the RMS error of
-# the mean, and early on, with falls in the data, that would mean exploring with O(10%) of the
-# limits on every joint, which topples the robot. Evaluations (`--set num_evals=N`) follow the paper's protocol: 5 s episodes (1000 steps).
+# (up to ~31 per step) scaled so that the critic's targets stay O(10), and a residual that starts
+# small (std = e^-3.5 ≈ 3% of each torque limit) so that early exploration does not topple the base.
+# The paper trains one env with many gradient steps per sample; with hundreds of envs we keep that
+# ratio up with 16 epochs of 4 minibatches (64 Adam steps per rollout) and a larger step size. The
+# std is capped at 5% of each torque limit: the NLL of eq. 8 sets it to the RMS error of the mean,
+# and early on, with falls in the data, that would mean exploring with O(10%) of the limits on
+# every joint, which topples the robot. Evaluations (`--set num_evals=N`) follow the paper's
+# protocol: 5 s episodes (1000 steps).
 PPO_DEFAULTS = {"episode_length": EnvConfig().episode_length, "reward_scaling": 0.01,
                 "network.init_log_std": -3.5, "network.max_log_std": -3.0, "num_minibatches": 4,
                 "num_updates_per_batch": 16, "learning_rate": 5e-4, "checkpoint_every": 25,

@@ -167,24 +167,26 @@ def replay_policy(networks: networks_lib.PPONetworks, policy_params: Any,
   return mean, log_std
 
 
-def _values_and_targets(value_params, normalizer, rollout: Rollout, networks, cfg):
-  """V(s_t), and GAE's (v_s, advantages) of a rollout under critic `value_params`. [T, B] each."""
-  data = rollout.transitions
+def _values(value_params, normalizer, rollout: Rollout, networks):
+  """V(s_t) [T, B] and the bootstrap V(s_T) [B] of a rollout under critic `value_params`."""
   clip = networks.config.obs_clip
-  priv = networks_lib.normalize(normalizer["privileged_state"], data.obs["privileged_state"], clip)
-  boot = networks_lib.normalize(normalizer["privileged_state"],
-                                rollout.bootstrap_obs["privileged_state"], clip)
-  values = networks.critic.apply(value_params, priv)
-  bootstrap_value = networks.critic.apply(value_params, boot)
+  norm = lambda x: networks_lib.normalize(normalizer["privileged_state"], x, clip)
+  return (networks.critic.apply(value_params, norm(rollout.transitions.obs["privileged_state"])),
+          networks.critic.apply(value_params, norm(rollout.bootstrap_obs["privileged_state"])))
+
+
+def _targets(rollout: Rollout, values, bootstrap_value, cfg):
+  """GAE's (v_s, advantages) [T, B], gradient-stopped."""
+  data = rollout.transitions
   vs, advantages = compute_gae(data.truncation, data.termination,
                                data.reward * cfg.reward_scaling, values, bootstrap_value,
                                cfg.gae_lambda, cfg.discounting)
-  return values, jax.lax.stop_gradient(vs), jax.lax.stop_gradient(advantages)
+  return jax.lax.stop_gradient(vs), jax.lax.stop_gradient(advantages)
 
 
 def with_targets(params: Dict[str, Any], normalizer, rollout: Rollout, networks, cfg) -> Rollout:
   """The rollout with `value_target` and `advantage` computed once, from the critic in `params`."""
-  _, vs, advantages = _values_and_targets(params["value"], normalizer, rollout, networks, cfg)
+  vs, advantages = _targets(rollout, *_values(params["value"], normalizer, rollout, networks), cfg)
   return rollout._replace(transitions=rollout.transitions._replace(value_target=vs,
                                                                    advantage=advantages))
 
@@ -213,9 +215,10 @@ def compute_loss(params: Dict[str, Any], normalizer: Dict[str, networks_lib.Runn
                                 rollout.initial_carry)
   log_prob = networks_lib.gaussian_log_prob(data.action, mean, log_std)
 
-  values, vs, advantages = _values_and_targets(params["value"], normalizer, rollout, networks,
-                                               cfg)
-  if data.advantage is not None:  # fixed once per update by `with_targets`
+  values, bootstrap_value = _values(params["value"], normalizer, rollout, networks)
+  if data.advantage is None:  # Brax's way: targets from the current critic
+    vs, advantages = _targets(rollout, values, bootstrap_value, cfg)
+  else:  # fixed once per update by `with_targets`
     vs, advantages = data.value_target, data.advantage
   if cfg.normalize_advantage:
     advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)

@@ -4,9 +4,10 @@ One update:
   1. Roll the LSTM actor through B envs for `unroll_length` = T steps (`lax.scan`), storing each
      sequence's initial carry; the carry is zeroed exactly where an episode starts.
   2. GAE value targets and advantages from the critic as it was before the update (fixed for all
-     epochs, as in rsl_rl), then `num_updates_per_batch` epochs (`lax.scan`), each shuffling the B sequences over envs (never
-     across time) into `num_minibatches` minibatches (`lax.scan`), each a gradient step on
-     L_total = w_rl L_rl + w_sup L_sup (eq. 9) with truncated BPTT over the T steps.
+     epochs, as in rsl_rl), then `num_updates_per_batch` epochs (`lax.scan`), each shuffling the
+     B sequences over envs (never across time) into `num_minibatches` minibatches (`lax.scan`),
+     each a gradient step on L_total = w_rl L_rl + w_sup L_sup (eq. 9) with truncated BPTT over
+     the T steps.
   3. Merge the rollout's observations into the running normalizer.
 
 Data-parallel training (`make_ppo(..., devices=[...])`, see docs/multi_gpu.md): the B envs are
@@ -427,7 +428,8 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
   # must not shrink the other network's step through a shared global norm.
   clip = optax.clip_by_global_norm(cfg.max_grad_norm)
   optimizer = optax.chain(
-      optax.multi_transform({"policy": clip, "value": clip}, {"policy": "policy", "value": "value"}),
+      optax.multi_transform({"policy": clip, "value": clip},
+                            {"policy": "policy", "value": "value"}),
       optax.adam(cfg.learning_rate))
   obs_keys = ("state", "privileged_state")
 
@@ -527,11 +529,13 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
     training_step = jax.jit(make_training_step(
         unroll, lambda r: r, lambda r, k: shuffle_minibatches(r, k, cfg.num_minibatches)))
     # `init` and `reset` are jitted (op-by-op they would compile hundreds of tiny programs, which
-    # costs minutes on a GPU), and `place` commits a state to the device: the first update then
-    # sees the same argument shardings as every later one and compiles once.
+    # costs minutes on a GPU), and every state they or `place` give is committed to the device:
+    # the first update then sees the same argument shardings as every later one and compiles once.
     device = jax.devices()[0]
-    return PPO(nets, train_env, optimizer, jax.jit(init), jax.jit(reset), unroll, training_step,
-               place=lambda ts: jax.device_put(ts, device))
+    place = lambda tree: jax.device_put(tree, device)
+    init_jit, reset_jit = jax.jit(init), jax.jit(reset)
+    return PPO(nets, train_env, optimizer, lambda key: place(init_jit(key)),
+               lambda key: place(reset_jit(key)), unroll, training_step, place=place)
   return _data_parallel(PPO(nets, train_env, optimizer, init, reset, unroll, None), cfg,
                         devices, make_training_step)
 
@@ -695,17 +699,16 @@ def train(env, cfg: PPOConfig, *, initial_state: Optional[TrainingState] = None,
     `TrainResult`.
   """
   ppo = ppo or make_ppo(env, cfg)
-  ts = ppo.place(initial_state if initial_state is not None
-                 else ppo.init(jax.random.PRNGKey(cfg.seed)))
+  ts = (ppo.place(initial_state) if initial_state is not None
+        else ppo.init(jax.random.PRNGKey(cfg.seed)))
   reset_key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), int(ts.update_steps))
   rs = ppo.reset(reset_key)
-  if ppo.mesh is None:
-    rs = jax.device_put(rs, jax.devices()[0])
   tracker = EpisodeTracker()
   history = []
   last_saved = int(ts.update_steps)
-  marks = [m for m in eval_steps(cfg) if m > int(ts.env_steps)
-           or (m == 0 and int(ts.update_steps) == 0)]
+  start = int(ts.env_steps)
+  # A fresh run evaluates at step 0 too; a resumed one only at the marks still ahead.
+  marks = [m for m in eval_steps(cfg) if m > start or m == start == 0]
   evaluator = make_evaluator(env, ppo.networks, cfg) if marks else None
   eval_key = jax.random.PRNGKey(cfg.seed + 2)
 
@@ -733,9 +736,8 @@ def train(env, cfg: PPOConfig, *, initial_state: Optional[TrainingState] = None,
     metrics["update"] = int(ts.update_steps)
     metrics.update(pending_eval)
     pending_eval = {}
-    if marks and (steps >= marks[0] or steps >= cfg.num_timesteps):
-      while marks and steps >= marks[0]:
-        marks.pop(0)
+    if marks and steps >= marks[0]:  # the last mark is num_timesteps: the final update evaluates
+      marks = [m for m in marks if m > steps]
       metrics.update(evaluate(ts))
     t_last, steps_last = time.time(), steps
     history.append(metrics)

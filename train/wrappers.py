@@ -126,9 +126,10 @@ class AutoResetWrapper(Wrapper):
   With `full_reset=False` (Brax's convention) a finished env restarts from the state its first
   `reset` produced, which is free. If the env keeps its own PRNG key in `info["rng"]`, the new
   episode continues that key instead of replaying the first episode's, so its noise, delays and
-  commands are fresh draws (the model randomization drawn at the first reset stays). With `full_reset=True` every step also computes a fresh
-  `reset` from a per-env key and selects it where done, so each episode gets new initial-state
-  and model randomization, at the price of one `reset` per step.
+  commands are fresh draws (the model randomization drawn at the first reset stays). With
+  `full_reset=True` every step also computes a fresh `reset` from a per-env key and selects it
+  where done, so each episode gets new initial-state and model randomization, at the price of one
+  `reset` per step.
 
   The returned state keeps `done`, `reward` and `info["truncation"]` of the finished step, while
   `data`, `obs` and the env's own info keys (e.g. `base_torque`, `oracle_torque`) belong to the new

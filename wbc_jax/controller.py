@@ -159,6 +159,13 @@ class _DCMGains(NamedTuple):
   mass: float = 1.0
 
 
+class _DCMReferences(NamedTuple):
+  """ξ_ref and v_ref, the two reference fields `mjx_dcm.dcm_control` reads."""
+
+  dcm: jax.Array
+  vrp: jax.Array
+
+
 def dcm_law(com, com_vel, dcm_ref, vrp_ref, b, k_xi):
   """Eqs. (1), (4), (5): measured DCM, commanded VRP, and the CoM acceleration F/m.
 
@@ -168,13 +175,6 @@ def dcm_law(com, com_vel, dcm_ref, vrp_ref, b, k_xi):
   xi = com + b * com_vel  # eq. (1)
   v, acc = mjx_dcm.dcm_control(_DCMReferences(dcm_ref, vrp_ref), xi, com, _DCMGains(b, k_xi))
   return xi, v, acc
-
-
-class _DCMReferences(NamedTuple):
-  """ξ_ref and v_ref, the two reference fields `mjx_dcm.dcm_control` reads."""
-
-  dcm: jax.Array
-  vrp: jax.Array
 
 
 def build_qp(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
