@@ -14,19 +14,25 @@ case "$PART" in
   qp)
     timeout ${T_WBC:-400} python3 benchmarks/wbc.py --robots ${WBC_ROBOTS:-h1_2,kangaroo,bruce} \
       --batches 1024,4096,16384 --states ${WBC_STATES:-300} --no-piqp --repeats 5 \
-      --solver ${SOLVERS:-pallas,qpax,dense} --out "$OUT/wbc.md" 2>&1 | grep "^|\|Device\|rror" ;;
+      --solver ${SOLVERS:-pallas,qpax,dense} --out "$OUT/wbc.md" 2>&1 | tee "$OUT/wbc.log" | grep "^|\|Device\|rror" ;;
   env)
     timeout ${T_ENV:-500} python3 benchmarks/env.py --robots ${ENV_ROBOTS:-h1_2} \
       --batches ${ENV_BATCHES:-4096} --repeats 3 --solver ${SOLVER:-pallas} \
-      --out "$OUT/env.md" 2>&1 | grep "^|\|Device\|rror" ;;
+      --out "$OUT/env.md" 2>&1 | tee "$OUT/env.log" | grep "^|\|Device\|rror" ;;
   bor|il|resrl)
     # Runs under /tmp (checkpoints are large); metrics, config and export are copied to $OUT.
     timeout ${T_RUN:-540} python3 -m train.run --robot kangaroo --method "$PART" --num-envs 512 \
-      --num-timesteps ${STEPS:-3000000} --out "/tmp/runs/$PART" --set num_evals=${EVALS:-4} \
+      --num-timesteps ${STEPS:-3000000} --out "/tmp/runs/$PART" --set num_evals=${EVALS:-2} \
+      --set checkpoint_every=${CKPT:-46} \
       ${EXTRA:-} > "$OUT/$PART.log" 2>&1
     mkdir -p "$OUT/$PART"
     cp "/tmp/runs/$PART/metrics.jsonl" "/tmp/runs/$PART/config.json" "$OUT/$PART/"
     cp -r "/tmp/runs/$PART/export" "$OUT/$PART/" 2>/dev/null
+    # The checkpoints' policies (~4 MB each; at most 8 files come back, 16 MiB each): evaluate
+    # them afterwards with `python -m train.evaluate --checkpoint DIR/exports/<step>`.
+    # The final one is export/ already, unless the run was cut short.
+    (cd "/tmp/runs/$PART" && ls exports | sort -n | { if [ -d export ]; then head -n -1; else cat; fi; } \
+      | tail -${KEEP_EXPORTS:-3} | sed 's|^|exports/|' | xargs -r tar czf "$OUT/$PART/exports.tgz")
     grep "eval@" "$OUT/$PART.log" | cut -c1-60,200-400; tail -2 "$OUT/$PART.log" | cut -c1-300 ;;
   *) echo "unknown PART=$PART" >&2; exit 2 ;;
 esac

@@ -2,7 +2,12 @@
 evaluations of the mean action, `--set num_evals=N`, as dots), episode length, and the supervised
 error |mean - (tau* - tau_b)|.
 
-    python benchmarks/plot_learning.py LABEL=runs/bor/metrics.jsonl [LABEL=...] --out docs/curve.png
+    python benchmarks/plot_learning.py LABEL=runs/bor/metrics.jsonl [LABEL=...] --out docs/curve.png \
+        [--checkpoint-evals LABEL=evals.jsonl]
+
+`--checkpoint-evals` adds evaluations made afterwards of a run's saved policies: lines of
+`python -m train.evaluate --checkpoint runs/bor/exports/<step> --json` (they carry `env_steps`),
+drawn as squares in the colour of the run with the same LABEL.
 """
 
 import argparse
@@ -25,20 +30,29 @@ def main():
   ap.add_argument("runs", nargs="+", help="LABEL=path/to/metrics.jsonl")
   ap.add_argument("--out", required=True)
   ap.add_argument("--title", default="")
+  ap.add_argument("--checkpoint-evals", action="append", default=[], metavar="LABEL=PATH")
   args = ap.parse_args()
   fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
   names = ("success", "episode length (control steps)", "supervised error (N·m, mean |.|)")
+  colors = {}
   for spec in args.runs:
     label, path = spec.split("=", 1)
     rows, evals = load(path)
     x = [r["env_steps"] / 1e6 for r in rows]
     line, = axes[0].plot(x, [r["episode/success"] for r in rows], label=f"{label} (training)")
+    colors[label] = line.get_color()
     if evals:
       axes[0].plot([r["eval/env_steps"] / 1e6 for r in evals], [r["eval/success"] for r in evals],
                    "o--", color=line.get_color(), label=f"{label} (eval, 5 s)")
     axes[1].plot(x, [r["episode/length"] for r in rows], color=line.get_color(), label=label)
     axes[2].plot(x, [r.get("policy/sup_error") for r in rows], color=line.get_color(),
                  label=label)
+  for spec in args.checkpoint_evals:
+    label, path = spec.split("=", 1)
+    rows = sorted((json.loads(l) for l in open(path) if l.strip()), key=lambda r: r["env_steps"])
+    n = rows[0]["episodes"] if rows else 0
+    axes[0].plot([r["env_steps"] / 1e6 for r in rows], [r["success_rate"] / 100 for r in rows], "s",
+                 color=colors.get(label), mfc="none", label=f"{label} (checkpoint eval, {n} ep.)")
   for ax, name in zip(axes, names):
     ax.set_xlabel("env steps (millions)")
     ax.set_title(name, fontsize=10)

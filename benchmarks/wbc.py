@@ -183,7 +183,13 @@ def main():
     piqp_ms = None if args.no_piqp else 1e3 * piqp_latency(cfg, dyn, ref)
     for solver in solvers:
       scfg = dataclasses.replace(cfg, qp_solver=solver)
-      a = accuracy(scfg, dyn, ref, tau64, fallback64)
+      try:
+        a = accuracy(scfg, dyn, ref, tau64, fallback64)
+      except Exception as e:  # one solver failing to build or run must not hide the others
+        msg = f"{type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''}"
+        acc_lines.append(f"| {name} | {solver} | error: {msg} |")
+        print(acc_lines[-1], flush=True)
+        continue
       acc_lines.append(f"| {name} | {solver} | {cfg.iterations} | {ref_cfg.iterations} | "
                        f"{a['n']} | {a['fallback32']} | {a['max']:.2e} | {a['p99']:.2e} | "
                        f"{a['mean']:.2e} | {piqp_err:.2e} |")

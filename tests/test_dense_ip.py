@@ -236,6 +236,18 @@ def test_unknown_solver_is_rejected():
     D.solve_batched(*[jnp.asarray(a) for a in _batch(28, 6, 44, 1)], iterations=5, backend="cuda")
 
 
+def test_auto_solver_picks_the_kernel_only_for_float32_on_a_gpu():
+  assert qplib.resolve_solver("auto", jnp.float32, backend="gpu") == "pallas"
+  assert qplib.resolve_solver("auto", jnp.float64, backend="gpu") == "qpax"
+  assert qplib.resolve_solver("auto", jnp.float32, backend="cpu") == "qpax"
+  assert qplib.resolve_solver("dense", jnp.float32, backend="gpu") == "dense"
+  assert C.WBCConfig().qp_solver == "auto"
+  # Here (a CPU) "auto" is qpax: the same numbers.
+  qp = qplib.QP(*[jnp.asarray(a[0], jnp.float32) for a in _batch(28, 6, 44, 1, seed=4)])
+  np.testing.assert_array_equal(np.asarray(_solve(qp, 12, "auto").x),
+                                np.asarray(_solve(qp, 12, "qpax").x))
+
+
 def test_walks_with_the_dense_solver():
   """Closed loop in C MuJoCo, h1_2 (2 × 2 tiles): same pass marks as tests/test_walk.py."""
   out = walk.walk("h1_2", "0.2,0,0", 2.5, "mujoco", wbc_overrides=dict(qp_solver="dense"))

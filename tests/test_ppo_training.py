@@ -138,6 +138,8 @@ def test_cli_tiny_run_then_resume(tmp_path):
   assert m[-1]["episode/return"] is not None  # episodes of 20 steps finished
   # Every 3 updates, plus the end.
   assert sorted(int(s) for s in os.listdir(out / "checkpoints")) == [96, 192, 224]
+  assert sorted(int(s) for s in os.listdir(out / "exports")) == [96, 192, 224]
+  assert networks_lib.load_exported(str(out / "exports" / "96")).config["env_steps"] == 96
   assert any(f.startswith("events") for f in os.listdir(out / "tb"))
   exported = networks_lib.load_exported(str(out / "export"))
   assert exported.config["robot"] == "point_mass_oracle" and exported.config["env_steps"] == 224

@@ -66,7 +66,7 @@ class EnvConfig:
   fall_height: float = 0.6  # share of the home base height
   terrain_roughness: float = 0.0  # m std of a heightfield; 0 = flat plane (the paper's table)
   randomize_model: bool = True
-  qp_solver: str = "qpax"  # the WBC's QP solver for base and oracle (`wbc_jax.qp.SOLVERS`)
+  qp_solver: str = "auto"  # the WBC's QP solver for base and oracle (`wbc_jax.qp.SOLVERS`)
 
   @property
   def episode_length(self) -> int:

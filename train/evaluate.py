@@ -127,6 +127,7 @@ def main(argv=None) -> int:
   args = ap.parse_args(argv)
   kw = {}
   policy = args.policy
+  trained_steps = None
   if args.checkpoint:
     import os
     from train import networks
@@ -140,6 +141,7 @@ def main(argv=None) -> int:
       return 2
     kw = dict(actor=actor, init_carry=init_carry(), residual=exported.get("residual", True))
     policy = "learned"
+    trained_steps = exported.get("env_steps")
   try:
     out = evaluate(args.robot, policy, args.beta, args.episodes, args.seed, args.seconds,
                    record_qpos=bool(args.video), **kw)
@@ -151,6 +153,8 @@ def main(argv=None) -> int:
     out["video"] = args.video
   out.pop("_qpos", None)
   out.pop("_env", None)
+  if trained_steps is not None:  # where on the learning curve this policy is
+    out["env_steps"] = int(trained_steps)
   if args.json:
     print(json.dumps(out))
   else:

@@ -9,6 +9,8 @@ Writes into DIR:
   tb/                 TensorBoard scalars (tensorboardX)
   checkpoints/<step>/ orbax checkpoints every `checkpoint_every` updates and at the end
   export/             params.msgpack + config.json for `train.networks.load_exported`
+  exports/<step>/     the same for the policy of every checkpoint (for `train.evaluate
+                      --checkpoint DIR/exports/<step>`, e.g. to evaluate the learning curve)
 
 `--set` takes any config field, dotted for nested ones: `--set unroll_length=16
 --set network.lstm_sizes=64,64 --set env_kwargs.beta=0.5`. With `--resume` the saved config is the
@@ -165,8 +167,17 @@ def main(argv: Optional[List[str]] = None) -> int:
       if v is not None:
         writer.add_scalar(k, v, step)
 
+  def export(ts, directory: str) -> None:
+    networks_lib.export_policy(
+        directory, ppo.networks, ts.params["policy"], ts.normalizer["state"],
+        cfg.normalize_observations,
+        extra_config={"robot": cfg.robot, "method": cfg.method, "residual": cfg.residual,
+                      "env_steps": int(ts.env_steps)})
+
   def save(ts) -> None:
     checkpoint.save(args.out, ts, config_dict)
+    if is_main:  # the policy alone (a few MB), for evaluating the learning curve afterwards
+      export(ts, os.path.join(args.out, "exports", str(int(ts.env_steps))))
 
   if is_main:
     where = (f" on {len(devices)} devices ({jax.process_count()} process(es) x "
@@ -184,11 +195,7 @@ def main(argv: Optional[List[str]] = None) -> int:
   ts = result.training_state
   if not is_main:
     return 0
-  networks_lib.export_policy(
-      os.path.join(args.out, "export"), ppo.networks, ts.params["policy"],
-      ts.normalizer["state"], cfg.normalize_observations,
-      extra_config={"robot": cfg.robot, "method": cfg.method, "residual": cfg.residual,
-                    "env_steps": int(ts.env_steps)})
+  export(ts, os.path.join(args.out, "export"))
   print(f"done: {int(ts.env_steps):,} steps; exported policy to {args.out}/export", flush=True)
   return 0
 

@@ -68,7 +68,7 @@ class WBCConfig:
   f_min: float = 0.01  # per stance contact point, as a share of the robot's weight
   f_max: float = 1.5  # per stance contact point, as a share of the robot's weight
   iterations: int = 20  # fixed interior point budget (see `wbc_jax.qp.solve`)
-  qp_solver: str = "qpax"  # "qpax", "dense" or "pallas" (see `wbc_jax.qp.solve`)
+  qp_solver: str = "auto"  # "auto", "qpax", "dense" or "pallas" (see `wbc_jax.qp.solve`)
   eq_tol: float = 1e-3  # accepted equality residual (share of the weight)
   ineq_tol: float = 1e-2  # accepted constraint violation (share of weight / of torque limit)
   fallback_omega: float = 15.0

@@ -23,8 +23,9 @@ A swing foot keeps its rows with zero-force bounds, so shapes never change under
 Cost: Σ_i w_i ‖A_i x − b_i‖² + regularization, built from `Objective`s (mink style: each task
 returns its Hessian and gradient, `build_qp` stacks them).
 
-Solvers (`solve`): qpax's explicit PDIP (default), or `wbc_jax.dense_ip`'s fused fixed-iteration
-Mehrotra solver with sweep-operator inverses, in XLA ("dense") or as one Pallas kernel ("pallas").
+Solvers (`solve`): qpax's explicit PDIP (the default off a GPU), or `wbc_jax.dense_ip`'s fused fixed-iteration
+Mehrotra solver with sweep-operator inverses, in XLA ("dense") or as one Pallas kernel ("pallas",
+the default for float32 on a GPU).
 """
 
 from __future__ import annotations
@@ -37,7 +38,17 @@ import qpax
 
 from wbc_jax import dense_ip
 
-SOLVERS = ("qpax", "dense", "pallas")
+SOLVERS = ("auto", "qpax", "dense", "pallas")
+
+
+def resolve_solver(solver: str, dtype=jnp.float32, backend: str | None = None) -> str:
+  """The solver "auto" stands for: the fused kernel ("pallas") for float32 on a GPU, where it is
+  1.8-2.7x faster than qpax at the same accuracy (docs/results.md), else "qpax" (on a CPU Pallas
+  only interprets, and the kernel is float32). Other names are returned as given."""
+  if solver != "auto":
+    return solver
+  backend = backend or jax.default_backend()
+  return "pallas" if backend == "gpu" and jnp.dtype(dtype) == jnp.float32 else "qpax"
 
 
 class Objective(NamedTuple):
@@ -144,7 +155,7 @@ class Solution(NamedTuple):
   finite: jax.Array  # () bool
 
 
-def solve(qp: QP, iterations: int, solver: str = "qpax") -> Solution:
+def solve(qp: QP, iterations: int, solver: str = "auto") -> Solution:
   """Solves `qp` with a primal-dual interior point for exactly `iterations` steps.
 
   The convergence flag is not used: in float32 qpax's is almost never set at this size even when the
@@ -154,7 +165,8 @@ def solve(qp: QP, iterations: int, solver: str = "qpax") -> Solution:
   Args:
     qp: one QP (unbatched; `vmap` this function for a batch).
     iterations: fixed number of interior point steps.
-    solver: "qpax" (`qpax.solve_qp`, Cholesky-based), "dense" (`dense_ip.solve`: the same
+    solver: "auto" (`resolve_solver`: "pallas" for float32 on a GPU, else "qpax"), "qpax"
+      (`qpax.solve_qp`, Cholesky-based), "dense" (`dense_ip.solve`: the same
       Mehrotra iteration with explicit sweep inverses, in XLA) or "pallas" (`dense_ip.solve_pallas`:
       that iteration as one fused Pallas Triton kernel). "pallas" is for batched solves: under
       `vmap` Pallas turns the batch into the kernel's grid (one launch, one QP per program); alone
@@ -163,6 +175,7 @@ def solve(qp: QP, iterations: int, solver: str = "qpax") -> Solution:
   Raises:
     ValueError: for an unknown `solver`.
   """
+  solver = resolve_solver(solver, qp.Q.dtype)
   if solver == "qpax":
     x, *_ = qpax.solve_qp(qp.Q, qp.q, qp.A, qp.b, qp.G, qp.h, solver_tol=0.0,
                           max_iter=iterations)
