@@ -241,7 +241,7 @@ def test_auto_solver_picks_the_kernel_only_for_float32_on_a_gpu():
   assert qplib.resolve_solver("auto", jnp.float64, backend="gpu") == "qpax"
   assert qplib.resolve_solver("auto", jnp.float32, backend="cpu") == "qpax"
   assert qplib.resolve_solver("dense", jnp.float32, backend="gpu") == "dense"
-  assert C.WBCConfig().qp_solver == "auto"
+  assert C.WBCConfig.for_robot(robots.load("bruce")).qp_solver == "auto"
   # Here (a CPU) "auto" is qpax: the same numbers.
   qp = qplib.QP(*[jnp.asarray(a[0], jnp.float32) for a in _batch(28, 6, 44, 1, seed=4)])
   np.testing.assert_array_equal(np.asarray(_solve(qp, 12, "auto").x),

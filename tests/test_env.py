@@ -161,3 +161,47 @@ def test_nan_state_ends_episode_without_spreading(env_beta0):
     assert np.all(np.isfinite(np.asarray(x)))
   s2 = step(s1, jnp.zeros((env.action_size,)))  # continuing from it stays finite
   assert np.all(np.isfinite(np.asarray(s2.obs["state"])))
+
+
+def test_vmap_env_chunks_on_the_cpu_with_the_same_results():
+  from train import wrappers
+  f = lambda x, y: {"a": x * 2.0 + jnp.sum(y), "b": jnp.outer(x, x)}
+  x, y = jnp.arange(40 * 3.0).reshape(40, 3), jnp.ones((40, 5))
+  got, want = wrappers.vmap_env(f)(x, y), jax.vmap(f)(x, y)
+  for k in want:
+    np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(want[k]))
+  assert "scan" in str(jax.make_jaxpr(wrappers.vmap_env(f))(x, y))  # 40 > 16: chunked
+  assert "scan" not in str(jax.make_jaxpr(wrappers.vmap_env(f))(x[:16], y[:16]))
+
+
+_TWO_SOLVES = """
+import sys, jax, jax.numpy as jnp
+sys.path.insert(0, {tests!r})
+from test_dense_ip import _batch
+from train.wrappers import vmap_env
+from wbc_jax import qp as qplib
+qa, qb = [qplib.QP(*[jnp.asarray(a, jnp.float32) for a in _batch(42, 6, 72, 64, seed=s)])
+          for s in (1, 2)]
+solve = lambda q: qplib.solve(q, 20, "qpax").x
+both = jax.jit(vmap_env(lambda a, b: (solve(a), solve(b))))  # independent, like base and oracle
+for _ in range(300):
+  jax.block_until_ready(both(qa, qb))
+print("ok")
+"""
+
+
+def test_batched_base_and_oracle_solves_do_not_deadlock_on_the_cpu(tmp_path):
+  """Two independent batched qpax solves (the env's base and oracle QPs) at batch 64 deadlock
+  jaxlib's CPU LAPACK thread pool on a 2-core machine under a plain `vmap`; `vmap_env` runs them
+  in chunks that do not. In a subprocess, so that a hang fails the test instead of the suite."""
+  import os
+  import subprocess
+  import sys
+  script = tmp_path / "two_solves.py"
+  script.write_text(_TWO_SOLVES.format(tests=os.path.dirname(__file__)))
+  try:
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          timeout=240)
+  except subprocess.TimeoutExpired:
+    pytest.fail("batched qpax solves under vmap_env hung")
+  assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-2000:]

@@ -172,8 +172,28 @@ class AutoResetWrapper(Wrapper):
     return state.replace(data=data, obs=obs, info=info)
 
 
+# jaxlib's CPU LAPACK kernels (the Cholesky and triangular solves inside qpax) split a batch of
+# more than ~16 over the host thread pool and block a pool thread until the pieces are done. Two
+# such kernels at once (the env's base and oracle QPs are independent) can take every thread of a
+# small pool and deadlock for good: on 2 cores, two concurrent batches of 32 or 64 qpax solves
+# hang in `lapack_spotrf_ffi` / `lapack_strsm_ffi` (jaxlib 0.10.2; batches of 16 ran 2,000 times).
+# On a CPU, batches are therefore mapped in chunks of `CPU_CHUNK`.
+CPU_CHUNK = 16
+
+
+def vmap_env(fn):
+  """`jax.vmap(fn)` over the leading axis of every argument; on a CPU, a batch larger than
+  `CPU_CHUNK` runs as `lax.map` over chunks of `CPU_CHUNK` (same results, see above)."""
+  def mapped(*args):
+    n = jax.tree.leaves(args)[0].shape[0]
+    if jax.default_backend() != "cpu" or n <= CPU_CHUNK:
+      return jax.vmap(fn)(*args)
+    return jax.lax.map(lambda a: fn(*a), args, batch_size=CPU_CHUNK)
+  return mapped
+
+
 class VmapWrapper(Wrapper):
-  """Batches a single env over a leading axis of keys / states / actions."""
+  """Batches a single env over a leading axis of keys / states / actions (`vmap_env`)."""
 
   def __init__(self, env, batch_size: Optional[int] = None):
     super().__init__(env)
@@ -182,10 +202,10 @@ class VmapWrapper(Wrapper):
   def reset(self, rng: jax.Array) -> State:
     if self.batch_size is not None:
       rng = jax.random.split(rng, self.batch_size)
-    return jax.vmap(self.env.reset)(rng)
+    return vmap_env(self.env.reset)(rng)
 
   def step(self, state: State, action: jax.Array) -> State:
-    return jax.vmap(self.env.step)(state, action)
+    return vmap_env(self.env.step)(state, action)
 
 
 def wrap_for_training(env, episode_length: int, action_repeat: int = 1,
