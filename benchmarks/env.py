@@ -36,8 +36,8 @@ def _time(f, *args, repeats=5):
   return compile_s, (time.perf_counter() - t0) / repeats, out
 
 
-def bench(robot: str, batch: int, repeats: int, solver: str = "qpax"):
-  env = env_lib.BipedEnv(robot, beta=1.0, qp_solver=solver)
+def bench(robot: str, batch: int, repeats: int, solver: str = "qpax", iterations=None):
+  env = env_lib.BipedEnv(robot, beta=1.0, qp_solver=solver, qp_iterations=iterations)
   keys = jax.random.split(jax.random.PRNGKey(0), batch)
   reset = jax.jit(jax.vmap(env.reset))
   state = jax.block_until_ready(reset(keys))
@@ -93,18 +93,20 @@ def main():
   ap.add_argument("--batches", default="64,256")
   ap.add_argument("--repeats", type=int, default=5)
   ap.add_argument("--solver", default="qpax", help="the WBC's QP solver (qpax, dense, pallas)")
+  ap.add_argument("--iterations", type=int, default=None,
+                  help="QP iterations of both WBCs (default: the WBC's, 20)")
   ap.add_argument("--out")
   args = ap.parse_args()
   dev = jax.devices()[0]
   lines = [f"Device: {dev.device_kind} ({dev.platform}); jax {jax.__version__}; "
-           f"QP solver {args.solver}", "",
+           f"QP solver {args.solver}, {args.iterations or 20} iterations", "",
            "| robot | envs | env ctrl steps/s | env step ms | bare physics steps/s (5 substeps) | "
            "env / bare | physics ms (randomized) | planner ms | base WBC ms | oracle WBC ms | "
            "peak mem / env KiB | env compile s | QP fallback base / oracle |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
   for robot in args.robots.split(","):
     for b in [int(x) for x in args.batches.split(",")]:
-      r = bench(robot, b, args.repeats, args.solver)
+      r = bench(robot, b, args.repeats, args.solver, args.iterations)
       lines.append(f"| {robot} | {b} | {r['env_sps']:,.0f} | {r['env_ms']:.2f} | "
                    f"{r['bare_sps']:,.0f} | {100 * r['ratio']:.0f}% | {r['phys_ms']:.2f} | "
                    f"{r['plan_ms']:.2f} | {r['base_ms']:.2f} | {r['oracle_ms']:.2f} | "

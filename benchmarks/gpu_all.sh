@@ -4,6 +4,11 @@
 #   PART=env   env throughput with the faster solver, at 4096 envs (issue 5)
 #   PART=bor   BOR on Kangaroo to 3M steps with evaluations (issue 6)
 #   PART=il / PART=resrl   the other two learning curves (issue 6)
+#   PART=bor_long   BOR to 20M steps over several calls (issue 6's 95% target): each call resumes
+#              from .ckpt/bor_long.tgz when it is carried (carry [".whl", ".ckpt"]), trains until
+#              T_RUN, and returns the newest checkpoint as $OUT/bor_long.tgz; copy that file to
+#              .ckpt/ for the next call. 20M steps at ~20k steps/s is ~17 min of training.
+#   PART=env_all   env throughput of the three robots at 1024/4096/16384 envs (issue 5's table)
 # Tables and metrics go to $OUT (default ./bench_out).
 set -u
 OUT=${OUT:-bench_out}; mkdir -p "$OUT"
@@ -17,7 +22,7 @@ case "$PART" in
       --solver ${SOLVERS:-pallas,qpax,dense} --out "$OUT/wbc.md" 2>&1 | tee "$OUT/wbc.log" | grep "^|\|Device\|rror" ;;
   env)
     timeout ${T_ENV:-500} python3 benchmarks/env.py --robots ${ENV_ROBOTS:-h1_2} \
-      --batches ${ENV_BATCHES:-4096} --repeats 3 --solver ${SOLVER:-pallas} \
+      --batches ${ENV_BATCHES:-4096} --repeats 3 --solver ${SOLVER:-pallas} ${ITERS:+--iterations $ITERS} \
       --out "$OUT/env.md" 2>&1 | tee "$OUT/env.log" | grep "^|\|Device\|rror" ;;
   bor|il|resrl)
     # Runs under /tmp (checkpoints are large); metrics, config and export are copied to $OUT.
@@ -34,5 +39,23 @@ case "$PART" in
     (cd "/tmp/runs/$PART" && ls exports | sort -n | { if [ -d export ]; then head -n -1; else cat; fi; } \
       | tail -${KEEP_EXPORTS:-3} | sed 's|^|exports/|' | xargs -r tar czf "$OUT/$PART/exports.tgz")
     grep "eval@" "$OUT/$PART.log" | cut -c1-60,200-400; tail -2 "$OUT/$PART.log" | cut -c1-300 ;;
+  env_all)
+    timeout ${T_ENV:-540} python3 benchmarks/env.py --robots ${ENV_ROBOTS:-h1_2,kangaroo,bruce} \
+      --batches ${ENV_BATCHES:-1024,4096,16384} --repeats 3 --solver ${SOLVER:-pallas} ${ITERS:+--iterations $ITERS} \
+      --out "$OUT/env_all.md" 2>&1 | tee "$OUT/env_all.log" | grep "^|\|Device\|rror" ;;
+  bor_long)
+    RUN=/tmp/runs/bor_long; RESUME=""
+    if [ -f .ckpt/bor_long.tgz ]; then
+      mkdir -p "$RUN" && tar xzf .ckpt/bor_long.tgz -C "$RUN" && RESUME=--resume
+    fi
+    timeout ${T_RUN:-540} python3 -m train.run --robot kangaroo --method bor --num-envs 512 \
+      --num-timesteps ${STEPS:-20000000} --out "$RUN" $RESUME --set num_evals=${EVALS:-5} \
+      --set checkpoint_every=${CKPT:-25} ${EXTRA:-} > "$OUT/bor_long.log" 2>&1
+    last=$(ls "$RUN/checkpoints" | grep -E '^[0-9]+$' | sort -n | tail -1)
+    (cd "$RUN" && tar czf "$OUT/bor_long.tgz" config.json metrics.jsonl "checkpoints/$last")
+    cp "$RUN/metrics.jsonl" "$OUT/bor_long_metrics.jsonl"
+    [ -d "$RUN/export" ] && cp "$RUN/export/params.msgpack" "$OUT/bor_long_params.msgpack" \
+      && cp "$RUN/export/config.json" "$OUT/bor_long_export_config.json"
+    grep "eval@\|resumed" "$OUT/bor_long.log" | cut -c1-60,200-400; tail -1 "$OUT/bor_long.log" | cut -c1-300 ;;
   *) echo "unknown PART=$PART" >&2; exit 2 ;;
 esac

@@ -205,3 +205,11 @@ def test_batched_base_and_oracle_solves_do_not_deadlock_on_the_cpu(tmp_path):
   except subprocess.TimeoutExpired:
     pytest.fail("batched qpax solves under vmap_env hung")
   assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-2000:]
+
+
+def test_qp_iterations_reach_both_controllers_and_bad_values_are_rejected():
+  env = env_lib.BipedEnv("bruce", qp_iterations=15)
+  assert env.walker.wbc_cfg.iterations == 15
+  assert env_lib.BipedEnv("bruce").walker.wbc_cfg.iterations == 20
+  with pytest.raises(ValueError, match="qp_iterations"):
+    env_lib.BipedEnv("bruce", qp_iterations=0)

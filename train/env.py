@@ -67,6 +67,7 @@ class EnvConfig:
   terrain_roughness: float = 0.0  # m std of a heightfield; 0 = flat plane (the paper's table)
   randomize_model: bool = True
   qp_solver: str = "auto"  # the WBC's QP solver for base and oracle (`wbc_jax.qp.SOLVERS`)
+  qp_iterations: Optional[int] = None  # interior-point iterations; None: the WBC's default (20)
 
   @property
   def episode_length(self) -> int:
@@ -135,8 +136,12 @@ class BipedEnv:
     self.rewards = rewards
     self.mj_model = self.robot.mj_model
     self.mjx_model = mjx.put_model(self.mj_model)
-    self.walker = W.WalkingController.for_robot(self.robot,
-                                                wbc_overrides={"qp_solver": config.qp_solver})
+    wbc = {"qp_solver": config.qp_solver}
+    if config.qp_iterations is not None:
+      if int(config.qp_iterations) < 1:
+        raise ValueError(f"qp_iterations must be a positive integer, got {config.qp_iterations!r}")
+      wbc["iterations"] = int(config.qp_iterations)
+    self.walker = W.WalkingController.for_robot(self.robot, wbc_overrides=wbc)
     m = self.mj_model
     self._qadr = jnp.array(self.walker.wbc_cfg.actuated_qpos)
     self._dadr = jnp.array(self.walker.wbc_cfg.actuated_dofs)
