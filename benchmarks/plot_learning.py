@@ -57,7 +57,7 @@ def main():
     ax.set_xlabel("env steps (millions)")
     ax.set_title(name, fontsize=10)
     ax.grid(alpha=0.3)
-  axes[0].legend(fontsize=7)
+  axes[0].legend(fontsize=6, loc="lower right", framealpha=0.85)
   axes[1].legend(fontsize=7)
   if args.title:
     fig.suptitle(args.title, fontsize=10)
