@@ -163,15 +163,29 @@ def test_nan_state_ends_episode_without_spreading(env_beta0):
   assert np.all(np.isfinite(np.asarray(s2.obs["state"])))
 
 
-def test_vmap_env_chunks_on_the_cpu_with_the_same_results():
+def test_vmap_env_keeps_large_cpu_batches_off_lapack():
   from train import wrappers
-  f = lambda x, y: {"a": x * 2.0 + jnp.sum(y), "b": jnp.outer(x, x)}
-  x, y = jnp.arange(40 * 3.0).reshape(40, 3), jnp.ones((40, 5))
-  got, want = wrappers.vmap_env(f)(x, y), jax.vmap(f)(x, y)
-  for k in want:
-    np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(want[k]))
-  assert "scan" in str(jax.make_jaxpr(wrappers.vmap_env(f))(x, y))  # 40 > 16: chunked
-  assert "scan" not in str(jax.make_jaxpr(wrappers.vmap_env(f))(x[:16], y[:16]))
+  from wbc_jax import qp as qplib
+  qp = qplib.QP(*[jnp.asarray(a, jnp.float32) for a in _batch_qps(12)])
+  solve = lambda q: qplib.solve(q, 5).x  # "auto"
+  hlo = lambda n: jax.jit(wrappers.vmap_env(solve)).lower(
+      jax.tree.map(lambda a: a[:n], qp)).as_text()
+  assert "lapack" in hlo(wrappers.CPU_QPAX_MAX_BATCH)  # small batch: qpax (LAPACK potrf/trsm)
+  assert "lapack" not in hlo(12)  # larger: the dense solver, matrix products only
+  small = jax.jit(jax.vmap(solve))(jax.tree.map(lambda a: a[:8], qp))
+  np.testing.assert_allclose(np.asarray(jax.jit(wrappers.vmap_env(solve))(qp))[:8],
+                             np.asarray(small), rtol=2e-3, atol=2e-3)
+  assert qplib.resolve_solver("auto") == "qpax"  # the override ends with the block
+  with pytest.raises(ValueError, match="auto_solver"):
+    with qplib.auto_solver("auto"):
+      pass
+
+
+def _batch_qps(n):
+  import sys, os
+  sys.path.insert(0, os.path.dirname(__file__))
+  from test_dense_ip import _batch
+  return _batch(42, 6, 72, n, seed=3)
 
 
 _TWO_SOLVES = """
@@ -182,7 +196,7 @@ from train.wrappers import vmap_env
 from wbc_jax import qp as qplib
 qa, qb = [qplib.QP(*[jnp.asarray(a, jnp.float32) for a in _batch(42, 6, 72, 64, seed=s)])
           for s in (1, 2)]
-solve = lambda q: qplib.solve(q, 20, "qpax").x
+solve = lambda q: qplib.solve(q, 20).x  # "auto", as in the env
 both = jax.jit(vmap_env(lambda a, b: (solve(a), solve(b))))  # independent, like base and oracle
 for _ in range(300):
   jax.block_until_ready(both(qa, qb))
@@ -192,8 +206,9 @@ print("ok")
 
 def test_batched_base_and_oracle_solves_do_not_deadlock_on_the_cpu(tmp_path):
   """Two independent batched qpax solves (the env's base and oracle QPs) at batch 64 deadlock
-  jaxlib's CPU LAPACK thread pool on a 2-core machine under a plain `vmap`; `vmap_env` runs them
-  in chunks that do not. In a subprocess, so that a hang fails the test instead of the suite."""
+  jaxlib's CPU LAPACK thread pool on a 2-core machine under a plain `vmap`; under `vmap_env` the
+  "auto" solver is LAPACK-free there. In a subprocess, so that a hang fails the test instead of
+  the suite."""
   import os
   import subprocess
   import sys

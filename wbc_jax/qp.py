@@ -30,6 +30,7 @@ the default for float32 on a GPU).
 
 from __future__ import annotations
 
+import contextlib
 from typing import NamedTuple
 
 import jax
@@ -41,12 +42,31 @@ from wbc_jax import dense_ip
 SOLVERS = ("auto", "qpax", "dense", "pallas")
 
 
+_AUTO_OVERRIDE: list = []
+
+
+@contextlib.contextmanager
+def auto_solver(solver: str):
+  """Within this block (while tracing), "auto" means `solver`. `train.wrappers.vmap_env` uses it
+  to keep large CPU batches off jaxlib's LAPACK kernels, which can deadlock (see there)."""
+  if solver not in SOLVERS or solver == "auto":
+    raise ValueError(f"auto_solver expects one of {SOLVERS[1:]}, got {solver!r}")
+  _AUTO_OVERRIDE.append(solver)
+  try:
+    yield
+  finally:
+    _AUTO_OVERRIDE.pop()
+
+
 def resolve_solver(solver: str, dtype=jnp.float32, backend: str | None = None) -> str:
-  """The solver "auto" stands for: the fused kernel ("pallas") for float32 on a GPU, where it is
-  1.8-2.7x faster than qpax at the same accuracy (docs/results.md), else "qpax" (on a CPU Pallas
-  only interprets, and the kernel is float32). Other names are returned as given."""
+  """The solver "auto" stands for: the one set by an enclosing `auto_solver` block, else the fused
+  kernel ("pallas") for float32 on a GPU, where it is 1.8-2.7x faster than qpax at the same
+  accuracy (docs/results.md), else "qpax" (on a CPU Pallas only interprets, and the kernel is
+  float32). Other names are returned as given."""
   if solver != "auto":
     return solver
+  if _AUTO_OVERRIDE:
+    return _AUTO_OVERRIDE[-1]
   backend = backend or jax.default_backend()
   return "pallas" if backend == "gpu" and jnp.dtype(dtype) == jnp.float32 else "qpax"
 
