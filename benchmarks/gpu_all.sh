@@ -20,10 +20,11 @@ case "$PART" in
     timeout ${T_WBC:-400} python3 benchmarks/wbc.py --robots ${WBC_ROBOTS:-h1_2,kangaroo,bruce} \
       --batches 1024,4096,16384 --states ${WBC_STATES:-300} --no-piqp --repeats 5 \
       --solver ${SOLVERS:-pallas,qpax,dense} --out "$OUT/wbc.md" 2>&1 | tee "$OUT/wbc.log" | grep "^|\|Device\|rror" ;;
-  env)
-    timeout ${T_ENV:-500} python3 benchmarks/env.py --robots ${ENV_ROBOTS:-h1_2} \
-      --batches ${ENV_BATCHES:-4096} --repeats 3 --solver ${SOLVER:-pallas} ${ITERS:+--iterations $ITERS} \
-      --out "$OUT/env.md" 2>&1 | tee "$OUT/env.log" | grep "^|\|Device\|rror" ;;
+  env|env_all)  # env: H1-2 at 4096 envs; env_all: the three robots at 1024/4096/16384 envs
+    if [ "$PART" = env ]; then robots=h1_2; batches=4096; else robots=h1_2,kangaroo,bruce; batches=1024,4096,16384; fi
+    timeout ${T_ENV:-540} python3 benchmarks/env.py --robots ${ENV_ROBOTS:-$robots} \
+      --batches ${ENV_BATCHES:-$batches} --repeats 3 --solver ${SOLVER:-pallas} ${ITERS:+--iterations $ITERS} \
+      --out "$OUT/$PART.md" 2>&1 | tee "$OUT/$PART.log" | grep "^|\|Device\|rror" ;;
   bor|il|resrl)
     # Runs under /tmp (checkpoints are large); metrics, config and export are copied to $OUT.
     timeout ${T_RUN:-540} python3 -m train.run --robot kangaroo --method "$PART" --num-envs 512 \
@@ -39,10 +40,6 @@ case "$PART" in
     (cd "/tmp/runs/$PART" && ls exports | sort -n | { if [ -d export ]; then head -n -1; else cat; fi; } \
       | tail -${KEEP_EXPORTS:-3} | sed 's|^|exports/|' | xargs -r tar czf "$OUT/$PART/exports.tgz")
     grep "eval@" "$OUT/$PART.log" | cut -c1-60,200-400; tail -2 "$OUT/$PART.log" | cut -c1-300 ;;
-  env_all)
-    timeout ${T_ENV:-540} python3 benchmarks/env.py --robots ${ENV_ROBOTS:-h1_2,kangaroo,bruce} \
-      --batches ${ENV_BATCHES:-1024,4096,16384} --repeats 3 --solver ${SOLVER:-pallas} ${ITERS:+--iterations $ITERS} \
-      --out "$OUT/env_all.md" 2>&1 | tee "$OUT/env_all.log" | grep "^|\|Device\|rror" ;;
   bor_long)
     RUN=/tmp/runs/bor_long; RESUME=""
     if [ -f .ckpt/bor_long.tgz ]; then

@@ -226,5 +226,5 @@ def test_qp_iterations_reach_both_controllers_and_bad_values_are_rejected():
   env = env_lib.BipedEnv("bruce", qp_iterations=15)
   assert env.walker.wbc_cfg.iterations == 15
   assert env_lib.BipedEnv("bruce").walker.wbc_cfg.iterations == 20
-  with pytest.raises(ValueError, match="qp_iterations"):
+  with pytest.raises(ValueError, match="iterations must be >= 1, got 0"):
     env_lib.BipedEnv("bruce", qp_iterations=0)

@@ -137,9 +137,7 @@ class BipedEnv:
     self.mj_model = self.robot.mj_model
     self.mjx_model = mjx.put_model(self.mj_model)
     wbc = {"qp_solver": config.qp_solver}
-    if config.qp_iterations is not None:
-      if int(config.qp_iterations) < 1:
-        raise ValueError(f"qp_iterations must be a positive integer, got {config.qp_iterations!r}")
+    if config.qp_iterations is not None:  # validated by `WBCConfig.for_robot`
       wbc["iterations"] = int(config.qp_iterations)
     self.walker = W.WalkingController.for_robot(self.robot, wbc_overrides=wbc)
     m = self.mj_model

@@ -93,7 +93,7 @@ class WBCConfig:
     if not cfg.com_height > 0:
       raise ValueError(f"com_height must be positive, got {cfg.com_height}")
     if cfg.iterations < 1:
-      raise ValueError("iterations must be >= 1")
+      raise ValueError(f"iterations must be >= 1, got {cfg.iterations}")
     if cfg.qp_solver not in qplib.SOLVERS:
       raise ValueError(f"qp_solver must be one of {qplib.SOLVERS}, got {cfg.qp_solver!r}")
     return cfg

@@ -185,7 +185,8 @@ def solve(qp: QP, iterations: int, solver: str = "auto") -> Solution:
   Args:
     qp: one QP (unbatched; `vmap` this function for a batch).
     iterations: fixed number of interior point steps.
-    solver: "auto" (`resolve_solver`: "pallas" for float32 on a GPU, else "qpax"), "qpax"
+    solver: "auto" (`resolve_solver`: the solver of an enclosing `auto_solver` block, else
+      "pallas" for float32 on a GPU, else "qpax"), "qpax"
       (`qpax.solve_qp`, Cholesky-based), "dense" (`dense_ip.solve`: the same
       Mehrotra iteration with explicit sweep inverses, in XLA) or "pallas" (`dense_ip.solve_pallas`:
       that iteration as one fused Pallas Triton kernel). "pallas" is for batched solves: under
