@@ -45,11 +45,18 @@ case "$PART" in
     if [ -f .ckpt/bor_long.tgz ]; then
       mkdir -p "$RUN" && tar xzf .ckpt/bor_long.tgz -C "$RUN" && RESUME=--resume
     fi
+    # JAX's persistent compilation cache travels too (.ckpt/jaxcache.tgz), so that a resumed
+    # call skips most of the ~2 minutes of compiling the training step and the evaluator.
+    export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache; mkdir -p /tmp/jaxcache
+    [ -f .ckpt/jaxcache.tgz ] && tar xzf .ckpt/jaxcache.tgz -C /tmp/jaxcache
     timeout ${T_RUN:-540} python3 -m train.run --robot kangaroo --method bor --num-envs 512 \
-      --num-timesteps ${STEPS:-20000000} --out "$RUN" $RESUME --set num_evals=${EVALS:-5} \
+      --num-timesteps ${STEPS:-20000000} --out "$RUN" $RESUME --set num_evals=${EVALS:-9} \
       --set checkpoint_every=${CKPT:-25} ${EXTRA:-} > "$OUT/bor_long.log" 2>&1
     last=$(ls "$RUN/checkpoints" | grep -E '^[0-9]+$' | sort -n | tail -1)
     (cd "$RUN" && tar czf "$OUT/bor_long.tgz" config.json metrics.jsonl "checkpoints/$last")
+    (cd /tmp/jaxcache && tar czf /tmp/jaxcache.tgz . && ls -l /tmp/jaxcache.tgz \
+      && [ $(stat -c %s /tmp/jaxcache.tgz) -lt 16000000 ] && cp /tmp/jaxcache.tgz "$OUT/")
+    ls -l "$OUT/bor_long.tgz"
     cp "$RUN/metrics.jsonl" "$OUT/bor_long_metrics.jsonl"
     [ -d "$RUN/export" ] && cp "$RUN/export/params.msgpack" "$OUT/bor_long_params.msgpack" \
       && cp "$RUN/export/config.json" "$OUT/bor_long_export_config.json"
