@@ -3,7 +3,10 @@ evaluations of the mean action, `--set num_evals=N`, as dots), episode length, a
 error |mean - (tau* - tau_b)|.
 
     python benchmarks/plot_learning.py LABEL=runs/bor/metrics.jsonl [LABEL=...] --out docs/curve.png \
-        [--checkpoint-evals LABEL=evals.jsonl]
+        [--checkpoint-evals LABEL=evals.jsonl] [--smooth N]
+
+`--smooth N` draws the training lines as means over windows of N updates, success and length
+weighted by the number of episodes that finished in each update (`episode/count`).
 
 `--checkpoint-evals` adds evaluations made afterwards of a run's saved policies: lines of
 `python -m train.evaluate --checkpoint runs/bor/exports/<step> --json` (they carry `env_steps`),
@@ -14,6 +17,7 @@ import argparse
 import json
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -25,12 +29,27 @@ def load(path):
   return [r for r in rows if r.get("episode/return") is not None], evals
 
 
+def smooth(values, weights, n):
+  """Trailing means over windows of `n` updates, weighted (updates with weight 0 count not)."""
+  v = np.asarray([np.nan if x is None else x for x in values], dtype=float)
+  w = np.asarray(weights, dtype=float) * np.isfinite(v)
+  if n <= 1:
+    return v
+  kernel = np.ones(n)
+  num = np.convolve(np.where(w > 0, v, 0.0) * w, kernel)[:len(v)]
+  den = np.convolve(w, kernel)[:len(v)]
+  with np.errstate(invalid="ignore", divide="ignore"):
+    return np.where(den > 0, num / den, np.nan)
+
+
 def main():
   ap = argparse.ArgumentParser()
   ap.add_argument("runs", nargs="+", help="LABEL=path/to/metrics.jsonl")
   ap.add_argument("--out", required=True)
   ap.add_argument("--title", default="")
   ap.add_argument("--checkpoint-evals", action="append", default=[], metavar="LABEL=PATH")
+  ap.add_argument("--smooth", type=int, default=1, metavar="N",
+                  help="mean the training lines over windows of N updates (default 1: raw)")
   args = ap.parse_args()
   fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
   names = ("success", "episode length (control steps)", "supervised error (N·m, mean |.|)")
@@ -39,14 +58,18 @@ def main():
     label, path = spec.split("=", 1)
     rows, evals = load(path)
     x = [r["env_steps"] / 1e6 for r in rows]
-    line, = axes[0].plot(x, [r["episode/success"] for r in rows], label=f"{label} (training)")
+    count = [r.get("episode/count", 1.0) or 0.0 for r in rows]
+    k = args.smooth
+    line, = axes[0].plot(x, smooth([r["episode/success"] for r in rows], count, k),
+                         label=f"{label} (training)")
     colors[label] = line.get_color()
     if evals:
       axes[0].plot([r["eval/env_steps"] / 1e6 for r in evals], [r["eval/success"] for r in evals],
                    "o--", color=line.get_color(), label=f"{label} (eval, 5 s)")
-    axes[1].plot(x, [r["episode/length"] for r in rows], color=line.get_color(), label=label)
-    axes[2].plot(x, [r.get("policy/sup_error") for r in rows], color=line.get_color(),
+    axes[1].plot(x, smooth([r["episode/length"] for r in rows], count, k), color=line.get_color(),
                  label=label)
+    axes[2].plot(x, smooth([r.get("policy/sup_error") for r in rows], [1.0] * len(rows), k),
+                 color=line.get_color(), label=label)
   for spec in args.checkpoint_evals:
     label, path = spec.split("=", 1)
     rows = sorted((json.loads(l) for l in open(path) if l.strip()), key=lambda r: r["env_steps"])
