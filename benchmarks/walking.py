@@ -30,9 +30,11 @@ def main():
   ap.add_argument("--jsonl")
   ap.add_argument("--iterations", type=int, help="override the WBC's QP iteration budget")
   ap.add_argument("--solver", help="override the WBC's QP solver")
+  ap.add_argument("--contact-model", choices=("points", "wrench"),
+                  help="override the WBC's contact force model")
   args = ap.parse_args()
-  wbc = {k: v for k, v in (("iterations", args.iterations), ("qp_solver", args.solver))
-         if v is not None}
+  wbc = {k: v for k, v in (("iterations", args.iterations), ("qp_solver", args.solver),
+                           ("contact_model", args.contact_model)) if v is not None}
   lines = ["| robot | command | fell | survived s | DCM mean cm | DCM max cm | foot cm | v achieved "
            "| v commanded | fallbacks | saturation |", "|" + "---|" * 11]
   for robot in args.robots.split(","):

@@ -155,6 +155,8 @@ def main():
                   help="budget of the float64 qpax reference (default: the same as the solvers')")
   ap.add_argument("--solver", default="qpax",
                   help="comma list of QP solvers to compare: qpax, dense, pallas")
+  ap.add_argument("--contact-model", default=None, choices=("points", "wrench"),
+                  help="the WBC's contact force model (default: the config's, 'points')")
   ap.add_argument("--repeats", type=int, default=10)
   ap.add_argument("--no-piqp", action="store_true")
   ap.add_argument("--out")
@@ -176,8 +178,10 @@ def main():
     if budget == budgets[0]:  # sample once per robot
       robot, cfg0, dyn, ref = sample_states(name, args.states)
     cfg = cfg0 if budget is None else dataclasses.replace(cfg0, iterations=budget)
+    if args.contact_model:
+      cfg = dataclasses.replace(cfg, contact_model=args.contact_model)
     ref_cfg = dataclasses.replace(cfg, iterations=args.ref_iterations or cfg.iterations)
-    nvars = robot.nv + 3 * robot.contact_site_ids.size
+    nvars = robot.nv + (12 if cfg.contact_model == "wrench" else 3 * robot.contact_site_ids.size)
     tau64, fallback64, piqp_err = reference64(ref_cfg, dyn, ref,
                                               piqp_subset=0 if args.no_piqp else 50)
     piqp_ms = None if args.no_piqp else 1e3 * piqp_latency(cfg, dyn, ref)

@@ -14,6 +14,13 @@ Tasks (paper, "Whole-body Robot Control"; Englsberger et al. 2018):
 * Posture: joint PD towards the home posture, with a small weight (arms, if modelled, too).
 * Regularization of q̈ and of the contact forces.
 
+Contact forces (`WBCConfig.contact_model`): "points" has one 3D force per contact point, each in
+a linearized friction cone (the QP of the paper's controller: 18 + 24 = 42 variables for a biped
+with 12 leg joints and four-point feet); "wrench" has one 6D wrench per foot at the centre of its
+support rectangle, in the sole frame, inside the contact wrench cone of the same corner pyramids
+(`qp.contact_wrench_cone`): the same set of feasible contact wrenches, with 12 force variables
+instead of 24 (30 in all), which a QP solver pays for cubically.
+
 A solve whose result is non-finite or violates its constraints is replaced by a joint PD with
 gravity compensation; the event is flagged in the diagnostics and never emits NaN.
 """
@@ -31,6 +38,7 @@ import mjx_dcm
 from wbc_jax import qp as qplib
 
 GRAVITY = 9.81
+CONTACT_MODELS = ("points", "wrench")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +56,7 @@ class WBCConfig:
   torque_limits: tuple  # (nu,) Nm
   n_contacts_per_foot: int
   line_foot: bool = False  # the foot touches along its x axis and may roll freely about it
+  contact_model: str = "points"  # "points" (3D force per point) or "wrench" (6D per foot)
   k_xi: float = 5.0  # K_ξ (1/s), DCM error decays as exp(−K_ξ t)
   foot_omega: float = 40.0
   foot_rot_omega: float = 30.0
@@ -94,6 +103,8 @@ class WBCConfig:
       raise ValueError(f"com_height must be positive, got {cfg.com_height}")
     if cfg.iterations < 1:
       raise ValueError(f"iterations must be >= 1, got {cfg.iterations}")
+    if cfg.contact_model not in CONTACT_MODELS:
+      raise ValueError(f"contact_model must be one of {CONTACT_MODELS}, got {cfg.contact_model!r}")
     if cfg.qp_solver not in qplib.SOLVERS:
       raise ValueError(f"qp_solver must be one of {qplib.SOLVERS}, got {cfg.qp_solver!r}")
     return cfg
@@ -177,11 +188,50 @@ def dcm_law(com, com_vel, dcm_ref, vrp_ref, b, k_xi):
   return xi, v, acc
 
 
+def contact_map(dyn, cfg: WBCConfig):
+  """The contact force variables' map to generalized forces, and the feet's support geometry.
+
+  Returns a dict with
+    JT: (nv, n_f) generalized force of the force variables (n_f = 3 n_c for "points", 12 for
+      "wrench": per foot, (f, τ) in the sole frame at the support centre),
+    half_x, half_y: (2,) support half-lengths ("wrench" only),
+    to_points: (2, n_c, 3, 6) the least-norm corner forces (world frame) of a sole-frame wrench,
+      for the diagnostics ("wrench" only).
+
+  The wrench rows are exact for rigid feet: the centre c = mean of the contact points has
+  J_c = mean of their Jacobians, and a wrench (f, τ) at c does J_cᵀ R f + J_ωᵀ R τ of work.
+  """
+  nv = dyn.qvel.shape[0]
+  n_c = cfg.n_contacts_per_foot
+  if cfg.contact_model == "points":
+    return dict(JT=dyn.J_contact.reshape(2 * n_c * 3, nv).T)
+  cols, hx, hy, to_points = [], [], [], []
+  for f in range(2):
+    R = dyn.foot_rot[f]
+    centre = jnp.mean(dyn.contact_pos[f], axis=0)
+    J_c = jnp.mean(dyn.J_contact[f], axis=0)  # (3, nv)
+    cols.append(jnp.concatenate([R.T @ J_c, R.T @ dyn.J_foot[f, 3:]], axis=0).T)  # (nv, 6)
+    r = (dyn.contact_pos[f] - centre) @ R  # (n_c, 3) in the sole frame
+    hx.append(jnp.max(jnp.abs(r[:, 0])))
+    hy.append(jnp.max(jnp.abs(r[:, 1])))
+    # Grasp map (6, 3 n_c) of sole-frame corner forces; its regularized pseudo-inverse.
+    skew = jnp.stack([jnp.cross(jnp.broadcast_to(ri, (3, 3)), jnp.eye(3, dtype=r.dtype)).T
+                      for ri in r])  # (n_c, 3, 3): [r_i]×
+    Gm = jnp.concatenate([jnp.tile(jnp.eye(3, dtype=r.dtype), (1, n_c)),
+                          jnp.concatenate(list(skew), axis=1)], axis=0)
+    D = Gm.T @ jnp.linalg.inv(Gm @ Gm.T + 1e-9 * jnp.eye(6, dtype=r.dtype))  # (3 n_c, 6)
+    to_points.append(jnp.einsum("ab,nbk->nak", R, D.reshape(n_c, 3, 6)))
+  return dict(JT=jnp.concatenate(cols, axis=1), half_x=jnp.stack(hx), half_y=jnp.stack(hy),
+              to_points=jnp.stack(to_points))
+
+
 def build_qp(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
   """Stacks tasks and limits into a fixed-shape QP. Returns (qp, aux) with aux for diagnostics."""
   dtype = dyn.M.dtype
   nv = dyn.qvel.shape[0]
   nc = 2 * cfg.n_contacts_per_foot
+  cmap = contact_map(dyn, cfg)
+  n_f = cmap["JT"].shape[1]
   act = jnp.array(cfg.actuated_dofs)
   tau_max = jnp.asarray(cfg.torque_limits, dtype)
   mass = dyn.mass
@@ -192,7 +242,7 @@ def build_qp(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
   h = dyn.h - dyn.qfrc_passive  # bias minus passive (damping) forces
 
   def rows(J):  # (k, nv) task on q̈ -> (k, n) with a zero force block
-    return jnp.concatenate([J, jnp.zeros((J.shape[0], 3 * nc), dtype)], axis=1)
+    return jnp.concatenate([J, jnp.zeros((J.shape[0], n_f), dtype)], axis=1)
 
   # CoM from the DCM law.
   xi, v_cmd, com_acc = dcm_law(dyn.com, dyn.com_vel, ref.dcm, ref.vrp, b, cfg.k_xi)
@@ -237,18 +287,25 @@ def build_qp(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
       - kd(cfg.posture_omega) * qd_act
   objectives.append(qplib.least_squares(rows(S), a_post, cfg.w_posture))
   objectives.append(qplib.regularization(jnp.concatenate([
-      jnp.full((nv,), cfg.w_qacc, dtype), jnp.full((3 * nc,), cfg.w_force, dtype)])))
+      jnp.full((nv,), cfg.w_qacc, dtype), jnp.full((n_f,), cfg.w_force, dtype)])))
 
   # Floating-base dynamics, rows scaled by the weight.
-  J = dyn.J_contact.reshape(nc * 3, nv)  # (3 nc, nv)
-  JT_scaled = J.T * f_scale  # (nv, 3 nc): generalized force of f̃
+  JT_scaled = cmap["JT"] * f_scale  # (nv, n_f): generalized force of f̃
   A_eq = jnp.concatenate([dyn.M[:6], -JT_scaled[:6]], axis=1) / f_scale
   b_eq = -h[:6] / f_scale
-  stance_pts = jnp.repeat(ref.stance, cfg.n_contacts_per_foot).astype(dtype)
-  mu = cfg.mu if mu is None else mu
-  contact = qplib.friction_and_normal_limits(nc, nv, jnp.asarray(mu, dtype), stance_pts,
-                                             jnp.asarray(cfg.f_min, dtype),
-                                             jnp.asarray(cfg.f_max, dtype))
+  mu = jnp.asarray(cfg.mu if mu is None else mu, dtype)
+  if cfg.contact_model == "points":
+    stance_pts = jnp.repeat(ref.stance, cfg.n_contacts_per_foot).astype(dtype)
+    contact = qplib.friction_and_normal_limits(nc, nv, mu, stance_pts,
+                                               jnp.asarray(cfg.f_min, dtype),
+                                               jnp.asarray(cfg.f_max, dtype))
+  else:  # the same corner pyramids (μ/√2, as above) and per-point bounds, summed per foot
+    mu_feet = jnp.min(jnp.broadcast_to(mu, (nc,)).reshape(2, -1), axis=1) / jnp.sqrt(2.0)
+    n_c = cfg.n_contacts_per_foot
+    contact = qplib.contact_wrench_cone(nv, mu_feet, cmap["half_x"], cmap["half_y"],
+                                        ref.stance.astype(dtype),
+                                        jnp.asarray(n_c * cfg.f_min, dtype),
+                                        jnp.asarray(n_c * cfg.f_max, dtype))
   # Torque limits, each row scaled by its limit.
   torque = qplib.torque_limits(dyn.M[act] / tau_max[:, None], JT_scaled[act] / tau_max[:, None],
                                h[act] / tau_max, jnp.ones_like(tau_max))
@@ -256,7 +313,7 @@ def build_qp(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
   objectives.append(qplib.least_squares(torque.G[: act.shape[0]], -h[act] / tau_max, cfg.w_torque))
   problem = qplib.stack(objectives, [contact, torque], qplib.Constraint(A_eq, b_eq))
   aux = dict(xi=xi, v_cmd=v_cmd, com_acc=com_acc, JT_scaled=JT_scaled, h=h, f_scale=f_scale,
-             q_act=q_act, qd_act=qd_act)
+             q_act=q_act, qd_act=qd_act, contact_map=cmap)
   return problem, aux
 
 
@@ -265,9 +322,9 @@ def torques_from_solution(dyn, cfg: WBCConfig, x):
   nv = dyn.qvel.shape[0]
   act = jnp.array(cfg.actuated_dofs)
   f = x[nv:] * dyn.mass * GRAVITY
-  J = dyn.J_contact.reshape(-1, nv)
+  JT = contact_map(dyn, cfg)["JT"]
   h = dyn.h - dyn.qfrc_passive
-  return (dyn.M[act] @ x[:nv] + h[act] - J[:, act].T @ f)
+  return (dyn.M[act] @ x[:nv] + h[act] - JT[act] @ f)
 
 
 def control(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
@@ -309,7 +366,11 @@ def _control(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
   tau = jnp.where(ok, tau_qp, tau_fb)
   tau = jnp.clip(tau, -tau_max, tau_max)
 
-  forces = jnp.where(ok, f_tilde, 0.0).reshape(2, cfg.n_contacts_per_foot, 3) * aux["f_scale"]
+  f_ok = jnp.where(ok, f_tilde, 0.0) * aux["f_scale"]
+  if cfg.contact_model == "points":
+    forces = f_ok.reshape(2, cfg.n_contacts_per_foot, 3)
+  else:  # least-norm corner forces of each foot's wrench (world frame)
+    forces = jnp.einsum("fnak,fk->fna", aux["contact_map"]["to_points"], f_ok.reshape(2, 6))
   diag = Diagnostics(
       dcm_error=jnp.linalg.norm(aux["xi"] - ref.dcm),
       foot_error=jnp.linalg.norm(dyn.foot_pos - ref.foot_pos, axis=-1),

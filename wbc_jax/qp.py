@@ -144,6 +144,61 @@ def friction_and_normal_limits(n_contacts: int, nv: int, mu: jax.Array, stance: 
   return Constraint(G, h)
 
 
+def contact_wrench_cone(nv: int, mu: jax.Array, half_x: jax.Array, half_y: jax.Array,
+                        stance: jax.Array, fz_min: jax.Array, fz_max: jax.Array) -> Constraint:
+  """Contact wrench cone of rectangular feet, 18 rows per foot (in f̃ units).
+
+  Each foot's variables are its wrench w = (f_x, f_y, f_z, τ_x, τ_y, τ_z) at the centre of its
+  support rectangle (half-lengths X along the sole's x axis, Y along y), in the sole's frame. The
+  wrench is one that four corner forces inside the friction pyramids |f_x|, |f_y| ≤ μ f_z can
+  exert, exactly when (Caron, Pham and Nakamura, "Stability of surface contacts for humanoid
+  robots: closed-form formulae of the contact wrench cone for rectangular support areas",
+  ICRA 2015, eqs. 13-16):
+
+      |f_x| ≤ μ f_z,  |f_y| ≤ μ f_z,  |τ_x| ≤ Y f_z,  |τ_y| ≤ X f_z,
+      τ_min ≤ τ_z ≤ τ_max,
+      τ_min = −μ(X + Y) f_z + |Y f_x − μ τ_x| + |X f_y − μ τ_y|,
+      τ_max = +μ(X + Y) f_z − |Y f_x + μ τ_x| − |X f_y + μ τ_y|,
+
+  with τ = Σ r_i × f_i about the centre; each absolute value expands into two linear rows (16
+  rows). Two more bound the normal force: f_min ≤ f_z ≤ f_max in stance, f_z ≤ 0 in swing, which
+  with the cone forces the whole swing wrench to 0. A line foot (Y = 0) gets τ_x = 0.
+
+  Args:
+    nv: dofs (q̈ block width).
+    mu: (2,) friction coefficients of the feet's pyramids.
+    half_x, half_y: (2,) half-lengths of each support rectangle (m; torques in f̃·m units).
+    stance: (2,) 1.0 where the foot may carry load, 0.0 in swing.
+    fz_min, fz_max: () normal force bounds per stance foot (f̃ units).
+  """
+  dtype = stance.dtype
+  blocks = []
+  for f in range(2):
+    m, X, Y = mu[f], half_x[f], half_y[f]
+    z = jnp.zeros((), dtype)
+    one = jnp.ones((), dtype)
+    rows = [
+        [one, z, -m, z, z, z], [-one, z, -m, z, z, z],
+        [z, one, -m, z, z, z], [z, -one, -m, z, z, z],
+        [z, z, -Y, one, z, z], [z, z, -Y, -one, z, z],
+        [z, z, -X, z, one, z], [z, z, -X, z, -one, z],
+    ]
+    for s1 in (1.0, -1.0):
+      for s2 in (1.0, -1.0):
+        # τ_z ≥ τ_min:  s1 (Y f_x − μ τ_x) + s2 (X f_y − μ τ_y) − μ(X+Y) f_z − τ_z ≤ 0
+        rows.append([s1 * Y, s2 * X, -m * (X + Y), -s1 * m, -s2 * m, -one])
+        # τ_z ≤ τ_max:  s1 (Y f_x + μ τ_x) + s2 (X f_y + μ τ_y) − μ(X+Y) f_z + τ_z ≤ 0
+        rows.append([s1 * Y, s2 * X, -m * (X + Y), s1 * m, s2 * m, one])
+    rows += [[z, z, -one, z, z, z], [z, z, one, z, z, z]]
+    blocks.append(jnp.stack([jnp.stack([jnp.asarray(v, dtype) for v in r]) for r in rows]))
+  G_f = jnp.zeros((36, 12), dtype).at[:18, :6].set(blocks[0]).at[18:, 6:].set(blocks[1])
+  G = jnp.concatenate([jnp.zeros((36, nv), dtype), G_f], axis=1)
+  h = jnp.concatenate([jnp.concatenate([jnp.zeros((16,), dtype),
+                                        jnp.stack([-stance[f] * fz_min, stance[f] * fz_max])])
+                       for f in range(2)])
+  return Constraint(G, h)
+
+
 def torque_limits(M_act: jax.Array, JT_act: jax.Array, h_act: jax.Array,
                   tau_max: jax.Array) -> Constraint:
   """±τ ≤ τ_max with τ = M_act q̈ − JT_act f̃ + h_act.

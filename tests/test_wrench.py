@@ -1,0 +1,132 @@
+"""The "wrench" contact model: one 6D wrench per foot in the contact wrench cone."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import linprog
+
+import robots
+from wbc_jax import controller as C
+from wbc_jax import qp as qplib
+from wbc_jax import walk
+
+from test_wbc import _cast, _standing  # noqa: I100  pylint: disable=g-bad-import-order
+
+X, Y, MU = 0.1, 0.05, 0.7
+CORNERS = np.array([[X, Y, 0], [X, -Y, 0], [-X, Y, 0], [-X, -Y, 0]])
+
+
+def _cone_rows():
+  c = qplib.contact_wrench_cone(0, jnp.array([MU, MU]), jnp.array([X, X]), jnp.array([Y, Y]),
+                                jnp.array([1.0, 0.0]), jnp.asarray(0.0), jnp.asarray(10.0))
+  return np.asarray(c.G), np.asarray(c.h)
+
+
+def _corner_lp_feasible(w):
+  """Whether four corner forces in the pyramids |f_x|, |f_y| ≤ μ f_z exert the wrench w."""
+  A = np.zeros((6, 12))
+  G = []
+  for i, r in enumerate(CORNERS):
+    A[:3, 3 * i:3 * i + 3] = np.eye(3)
+    A[3:, 3 * i:3 * i + 3] = [[0, -r[2], r[1]], [r[2], 0, -r[0]], [-r[1], r[0], 0]]
+    for row in ([1, 0, -MU], [-1, 0, -MU], [0, 1, -MU], [0, -1, -MU]):
+      g = np.zeros(12)
+      g[3 * i:3 * i + 3] = row
+      G.append(g)
+  res = linprog(np.zeros(12), A_ub=np.array(G), b_ub=np.zeros(16), A_eq=A, b_eq=w,
+                bounds=[(None, None)] * 12)
+  return res.status == 0
+
+
+def test_cone_is_exactly_the_corner_pyramids():
+  G, h = _cone_rows()
+  assert G.shape == (36, 12) and h.shape == (36,)
+  cone = G[:16, :6]
+  rng = np.random.default_rng(0)
+  # Every wrench of corner forces inside the pyramids satisfies the 16 rows ...
+  for _ in range(300):
+    fz = rng.uniform(0, 1, 4)
+    f = np.stack([rng.uniform(-1, 1, 4) * MU * fz, rng.uniform(-1, 1, 4) * MU * fz, fz], 1)
+    w = np.concatenate([f.sum(0), np.cross(CORNERS, f).sum(0)])
+    assert (cone @ w).max() <= 1e-12
+  # ... and a wrench satisfies them exactly when some corner forces exert it (LP).
+  inside = 0
+  for _ in range(150):
+    w = np.concatenate([rng.uniform(-0.7, 0.7, 2), [1.0], rng.uniform(-0.1, 0.1, 2),
+                        rng.uniform(-0.08, 0.08, 1)])
+    ok = (cone @ w).max() <= 1e-9
+    inside += ok
+    assert ok == _corner_lp_feasible(w), w
+  assert 10 < inside < 140  # both sides of the boundary were sampled
+
+
+def test_normal_rows_and_swing():
+  G, h = _cone_rows()
+  # Stance foot (first): f_min ≤ f_z ≤ f_max; swing foot (second): f_z ≤ 0, so its cone is {0}.
+  np.testing.assert_array_equal(G[16, :6], [0, 0, -1, 0, 0, 0])
+  np.testing.assert_array_equal(G[17, :6], [0, 0, 1, 0, 0, 0])
+  assert h[17] == 10.0 and h[35] == 0.0
+  assert np.all(G[:18, 6:] == 0) and np.all(G[18:, :6] == 0)  # feet decoupled
+  res = linprog(-np.eye(12)[8], A_ub=G, b_ub=h, bounds=[(None, None)] * 12)  # max swing f_z
+  assert res.status == 0 and abs(res.x[8]) < 1e-9
+
+
+@pytest.fixture(scope="module")
+def h1_wrench():
+  r, dyn, ref = _standing("h1_2")
+  return r, dyn, ref, C.WBCConfig.for_robot(r, contact_model="wrench")
+
+
+def test_wrench_qp_is_30_variables_and_stands_analytically(h1_wrench):
+  r, dyn, ref, cfg = h1_wrench
+  problem, _ = jax.jit(C.build_qp, static_argnums=2)(_cast(dyn, jnp.float32),
+                                                     _cast(ref, jnp.float32), cfg)
+  assert problem.Q.shape == (r.nv + 12, r.nv + 12) and problem.G.shape == (36 + 2 * r.nu, r.nv + 12)
+  tau, diag = jax.jit(C.control, static_argnums=2)(_cast(dyn, jnp.float32),
+                                                   _cast(ref, jnp.float32), cfg)
+  weight = r.total_mass * 9.81
+  f = np.asarray(diag.contact_forces)  # least-norm corner forces of the wrenches
+  assert not bool(diag.fallback)
+  assert f[..., 2].sum() == pytest.approx(weight, rel=1e-3)
+  assert f[0, :, 2].sum() == pytest.approx(0.5 * weight, rel=1e-3)
+  assert np.abs(f[..., :2].sum(axis=(0, 1))).max() < 1e-3 * weight
+  tau = np.asarray(tau)
+  n = r.dof_per_leg
+  mirror = np.array([-1 if l.mirror_range else 1 for l in robots.h1_2.PARAMS.legs])
+  np.testing.assert_allclose(tau[:n], mirror * tau[n:], atol=1e-3 * np.abs(tau).max())
+  # The same physics as the point model: the torques agree to a few percent of the largest.
+  tau_pts, _ = jax.jit(C.control, static_argnums=2)(
+      _cast(dyn, jnp.float32), _cast(ref, jnp.float32), C.WBCConfig.for_robot(r))
+  assert np.abs(tau - np.asarray(tau_pts)).max() < 0.05 * np.abs(tau).max()
+
+
+def test_wrench_swing_foot_carries_nothing_and_float32_is_accurate(h1_wrench):
+  r, dyn, ref, cfg = h1_wrench
+  ctl = jax.jit(C.control, static_argnums=2)
+  one_foot = ref._replace(stance=np.array([1.0, 0.0]))
+  tau, diag = ctl(_cast(dyn, jnp.float32), _cast(one_foot, jnp.float32), cfg)
+  assert np.abs(np.asarray(diag.contact_forces)[1]).max() < 1e-3 * r.total_mass * 9.81
+  assert np.all(np.isfinite(np.asarray(tau)))
+  worst = 0.0
+  for seed in range(3):
+    _, dyn_p, ref_p = _standing("h1_2", perturb=0.02, seed=seed)
+    ref_p = ref_p._replace(dcm=ref_p.dcm + np.array([0.02, -0.01, 0.0]))
+    with jax.enable_x64(True):
+      tau64, d64 = ctl(_cast(dyn_p, jnp.float64), _cast(ref_p, jnp.float64), cfg)
+    tau32, d32 = ctl(_cast(dyn_p, jnp.float32), _cast(ref_p, jnp.float32), cfg)
+    assert not bool(d32.fallback) and not bool(d64.fallback)
+    worst = max(worst, np.abs(np.asarray(tau32) - np.asarray(tau64)).max()
+                / np.abs(np.asarray(tau64)).max())
+  assert worst < 1e-3
+
+
+def test_config_rejects_unknown_contact_model():
+  with pytest.raises(ValueError, match="contact_model"):
+    C.WBCConfig.for_robot(robots.load("bruce"), contact_model="patch")
+
+
+def test_kangaroo_walks_with_wrench_model():
+  out = walk.walk("kangaroo", "0.2,0,0", 2.5, "mujoco", wbc_overrides={"contact_model": "wrench"})
+  assert not out["fell"] and out["qp_fallbacks"] == 0
+  assert out["dcm_error_cm_mean"] < 3.0 and out["foot_error_cm_mean"] < 1.0
