@@ -36,8 +36,10 @@ def _time(f, *args, repeats=5):
   return compile_s, (time.perf_counter() - t0) / repeats, out
 
 
-def bench(robot: str, batch: int, repeats: int, solver: str = "qpax", iterations=None):
-  env = env_lib.BipedEnv(robot, beta=1.0, qp_solver=solver, qp_iterations=iterations)
+def bench(robot: str, batch: int, repeats: int, solver: str = "qpax", iterations=None,
+          contact_model=None):
+  env = env_lib.BipedEnv(robot, beta=1.0, qp_solver=solver, qp_iterations=iterations,
+                         contact_model=contact_model)
   keys = jax.random.split(jax.random.PRNGKey(0), batch)
   reset = jax.jit(jax.vmap(env.reset))
   state = jax.block_until_ready(reset(keys))
@@ -95,18 +97,21 @@ def main():
   ap.add_argument("--solver", default="qpax", help="the WBC's QP solver (qpax, dense, pallas)")
   ap.add_argument("--iterations", type=int, default=None,
                   help="QP iterations of both WBCs (default: the WBC's, 20)")
+  ap.add_argument("--contact-model", default=None, choices=("points", "wrench"),
+                  help="the WBCs' contact force model (default: the WBC's, points)")
   ap.add_argument("--out")
   args = ap.parse_args()
   dev = jax.devices()[0]
   lines = [f"Device: {dev.device_kind} ({dev.platform}); jax {jax.__version__}; "
-           f"QP solver {args.solver}, {args.iterations or 20} iterations", "",
+           f"QP solver {args.solver}, {args.iterations or 20} iterations, contact model "
+           f"{args.contact_model or 'points'}", "",
            "| robot | envs | env ctrl steps/s | env step ms | bare physics steps/s (5 substeps) | "
            "env / bare | physics ms (randomized) | planner ms | base WBC ms | oracle WBC ms | "
            "peak mem / env KiB | env compile s | QP fallback base / oracle |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
   for robot in args.robots.split(","):
     for b in [int(x) for x in args.batches.split(",")]:
-      r = bench(robot, b, args.repeats, args.solver, args.iterations)
+      r = bench(robot, b, args.repeats, args.solver, args.iterations, args.contact_model)
       lines.append(f"| {robot} | {b} | {r['env_sps']:,.0f} | {r['env_ms']:.2f} | "
                    f"{r['bare_sps']:,.0f} | {100 * r['ratio']:.0f}% | {r['phys_ms']:.2f} | "
                    f"{r['plan_ms']:.2f} | {r['base_ms']:.2f} | {r['oracle_ms']:.2f} | "

@@ -9,6 +9,8 @@
 #              T_RUN, and returns the newest checkpoint as $OUT/bor_long.tgz; copy that file to
 #              .ckpt/ for the next call. 20M steps at ~20k steps/s is ~17 min of training.
 #   PART=env_all   env throughput of the three robots at 1024/4096/16384 envs (issue 5's table)
+# CONTACT=wrench runs PART=qp / env / env_all with the WBC's 30-variable wrench contact model, and
+# ITERS=15 with 15 interior point iterations (both meet the 1e-3 accuracy target on the CPU).
 # Tables and metrics go to $OUT (default ./bench_out).
 set -u
 OUT=${OUT:-bench_out}; mkdir -p "$OUT"
@@ -19,11 +21,13 @@ case "$PART" in
   qp)
     timeout ${T_WBC:-400} python3 benchmarks/wbc.py --robots ${WBC_ROBOTS:-h1_2,kangaroo,bruce} \
       --batches 1024,4096,16384 --states ${WBC_STATES:-300} --no-piqp --repeats 5 \
-      --solver ${SOLVERS:-pallas,qpax,dense} --out "$OUT/wbc.md" 2>&1 | tee "$OUT/wbc.log" | grep "^|\|Device\|rror" ;;
+      --solver ${SOLVERS:-pallas,qpax,dense} ${ITERS:+--iterations $ITERS} \
+      ${CONTACT:+--contact-model $CONTACT} --out "$OUT/wbc.md" 2>&1 | tee "$OUT/wbc.log" | grep "^|\|Device\|rror" ;;
   env|env_all)  # env: H1-2 at 4096 envs; env_all: the three robots at 1024/4096/16384 envs
     if [ "$PART" = env ]; then robots=h1_2; batches=4096; else robots=h1_2,kangaroo,bruce; batches=1024,4096,16384; fi
     timeout ${T_ENV:-540} python3 benchmarks/env.py --robots ${ENV_ROBOTS:-$robots} \
       --batches ${ENV_BATCHES:-$batches} --repeats 3 --solver ${SOLVER:-pallas} ${ITERS:+--iterations $ITERS} \
+      ${CONTACT:+--contact-model $CONTACT} \
       --out "$OUT/$PART.md" 2>&1 | tee "$OUT/$PART.log" | grep "^|\|Device\|rror" ;;
   bor|il|resrl)
     # Runs under /tmp (checkpoints are large); metrics, config and export are copied to $OUT.

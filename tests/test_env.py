@@ -228,3 +228,11 @@ def test_qp_iterations_reach_both_controllers_and_bad_values_are_rejected():
   assert env_lib.BipedEnv("bruce").walker.wbc_cfg.iterations == 20
   with pytest.raises(ValueError, match="iterations must be >= 1, got 0"):
     env_lib.BipedEnv("bruce", qp_iterations=0)
+
+
+def test_contact_model_reaches_both_controllers_and_bad_values_are_rejected():
+  env = env_lib.BipedEnv("bruce", contact_model="wrench")
+  assert env.walker.wbc_cfg.contact_model == "wrench"
+  assert env_lib.BipedEnv("bruce").walker.wbc_cfg.contact_model == "points"
+  with pytest.raises(ValueError, match="contact_model must be one of"):
+    env_lib.BipedEnv("bruce", contact_model="patch")

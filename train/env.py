@@ -68,6 +68,7 @@ class EnvConfig:
   randomize_model: bool = True
   qp_solver: str = "auto"  # the WBC's QP solver for base and oracle (`wbc_jax.qp.SOLVERS`)
   qp_iterations: Optional[int] = None  # interior-point iterations; None: the WBC's default (20)
+  contact_model: Optional[str] = None  # the WBC's "points" or "wrench"; None: its default
 
   @property
   def episode_length(self) -> int:
@@ -139,6 +140,8 @@ class BipedEnv:
     wbc = {"qp_solver": config.qp_solver}
     if config.qp_iterations is not None:  # validated by `WBCConfig.for_robot`
       wbc["iterations"] = int(config.qp_iterations)
+    if config.contact_model is not None:  # validated by `WBCConfig.for_robot`
+      wbc["contact_model"] = str(config.contact_model)
     self.walker = W.WalkingController.for_robot(self.robot, wbc_overrides=wbc)
     m = self.mj_model
     self._qadr = jnp.array(self.walker.wbc_cfg.actuated_qpos)
