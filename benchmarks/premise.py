@@ -19,13 +19,17 @@ def main():
   ap.add_argument("--seed", type=int, default=0)
   ap.add_argument("--out")
   ap.add_argument("--jsonl")
+  ap.add_argument("--contact-model", choices=("points", "wrench"),
+                  help="the WBCs' contact force model (default: the WBC's, points)")
   args = ap.parse_args()
+  env_overrides = {"contact_model": args.contact_model} if args.contact_model else None
   rows = [(r, p, 1.0) for r in args.robots.split(",") for p in ("oracle", "base")]
   rows += [(args.mbc_robot, "mbc", float(b)) for b in args.mbc_betas.split(",") if b]
   lines = ["| robot | policy | beta | success % | DCM cm | foot cm | return | wall s |",
            "|---|---|---|---|---|---|---|---|"]
   for robot, policy, beta in rows:
-    r = evaluate.evaluate(robot, policy, beta, args.episodes, args.seed)
+    r = evaluate.evaluate(robot, policy, beta, args.episodes, args.seed,
+                          env_overrides=env_overrides)
     if args.jsonl:
       with open(args.jsonl, "a") as f:
         f.write(json.dumps(r) + "\n")
@@ -35,7 +39,8 @@ def main():
     print(lines[-1], flush=True)
     if args.out:
       with open(args.out, "w") as f:
-        f.write(f"{args.episodes} episodes of 5 s per row, seed {args.seed}, CPU (MJX).\n\n"
+        f.write(f"{args.episodes} episodes of 5 s per row, seed {args.seed}, CPU (MJX), "
+                f"contact model {args.contact_model or 'points'}.\n\n"
                 + "\n".join(lines) + "\n")
 
 

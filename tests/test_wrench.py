@@ -1,5 +1,7 @@
 """The "wrench" contact model: one 6D wrench per foot in the contact wrench cone."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -130,3 +132,17 @@ def test_kangaroo_walks_with_wrench_model():
   out = walk.walk("kangaroo", "0.2,0,0", 2.5, "mujoco", wbc_overrides={"contact_model": "wrench"})
   assert not out["fell"] and out["qp_fallbacks"] == 0
   assert out["dcm_error_cm_mean"] < 3.0 and out["foot_error_cm_mean"] < 1.0
+
+
+def test_wrench_controller_with_dense_solver_uses_no_lapack(h1_wrench):
+  # The env's large CPU batches rely on this (`train.wrappers.vmap_env`): batched LAPACK calls
+  # can deadlock jaxlib on small CPUs, and the wrench diagnostics must not bring one back.
+  _, dyn, ref, cfg = h1_wrench
+  dense = C.WBCConfig.for_robot(robots.load("h1_2"), contact_model="wrench", qp_solver="dense")
+  batch = lambda t: jax.tree.map(lambda a: jnp.stack([jnp.asarray(a, jnp.float32)] * 4), t)
+  hlo = jax.jit(jax.vmap(lambda d, r: C.control(d, r, dense))).lower(
+      batch(dyn), batch(ref)).as_text()
+  assert "lapack" not in hlo
+  points = dataclasses.replace(dense, contact_model="points")
+  assert "lapack" not in jax.jit(jax.vmap(lambda d, r: C.control(d, r, points))).lower(
+      batch(dyn), batch(ref)).as_text()

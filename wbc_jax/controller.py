@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import mjx_dcm
+from wbc_jax import dense_ip
 from wbc_jax import qp as qplib
 
 GRAVITY = 9.81
@@ -188,7 +189,7 @@ def dcm_law(com, com_vel, dcm_ref, vrp_ref, b, k_xi):
   return xi, v, acc
 
 
-def contact_map(dyn, cfg: WBCConfig):
+def contact_map(dyn, cfg: WBCConfig, with_points: bool = False):
   """The contact force variables' map to generalized forces, and the feet's support geometry.
 
   Returns a dict with
@@ -196,7 +197,7 @@ def contact_map(dyn, cfg: WBCConfig):
       "wrench": per foot, (f, τ) in the sole frame at the support centre),
     half_x, half_y: (2,) support half-lengths ("wrench" only),
     to_points: (2, n_c, 3, 6) the least-norm corner forces (world frame) of a sole-frame wrench,
-      for the diagnostics ("wrench" only).
+      for the diagnostics ("wrench" and `with_points` only).
 
   The wrench rows are exact for rigid feet: the centre c = mean of the contact points has
   J_c = mean of their Jacobians, and a wrench (f, τ) at c does J_cᵀ R f + J_ωᵀ R τ of work.
@@ -214,15 +215,20 @@ def contact_map(dyn, cfg: WBCConfig):
     r = (dyn.contact_pos[f] - centre) @ R  # (n_c, 3) in the sole frame
     hx.append(jnp.max(jnp.abs(r[:, 0])))
     hy.append(jnp.max(jnp.abs(r[:, 1])))
-    # Grasp map (6, 3 n_c) of sole-frame corner forces; its regularized pseudo-inverse.
+    if not with_points:
+      continue
+    # Grasp map (6, 3 n_c) of sole-frame corner forces; its regularized pseudo-inverse, with the
+    # LAPACK-free sweep inverse (batched LAPACK calls can deadlock jaxlib on small CPUs).
     skew = jnp.stack([jnp.cross(jnp.broadcast_to(ri, (3, 3)), jnp.eye(3, dtype=r.dtype)).T
                       for ri in r])  # (n_c, 3, 3): [r_i]×
     Gm = jnp.concatenate([jnp.tile(jnp.eye(3, dtype=r.dtype), (1, n_c)),
                           jnp.concatenate(list(skew), axis=1)], axis=0)
-    D = Gm.T @ jnp.linalg.inv(Gm @ Gm.T + 1e-9 * jnp.eye(6, dtype=r.dtype))  # (3 n_c, 6)
+    D = Gm.T @ dense_ip.sweep_inverse(Gm @ Gm.T + 1e-6 * jnp.eye(6, dtype=r.dtype), 6)
     to_points.append(jnp.einsum("ab,nbk->nak", R, D.reshape(n_c, 3, 6)))
-  return dict(JT=jnp.concatenate(cols, axis=1), half_x=jnp.stack(hx), half_y=jnp.stack(hy),
-              to_points=jnp.stack(to_points))
+  out = dict(JT=jnp.concatenate(cols, axis=1), half_x=jnp.stack(hx), half_y=jnp.stack(hy))
+  if with_points:
+    out["to_points"] = jnp.stack(to_points)
+  return out
 
 
 def build_qp(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
@@ -370,7 +376,8 @@ def _control(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
   if cfg.contact_model == "points":
     forces = f_ok.reshape(2, cfg.n_contacts_per_foot, 3)
   else:  # least-norm corner forces of each foot's wrench (world frame)
-    forces = jnp.einsum("fnak,fk->fna", aux["contact_map"]["to_points"], f_ok.reshape(2, 6))
+    to_points = contact_map(dyn, cfg, with_points=True)["to_points"]
+    forces = jnp.einsum("fnak,fk->fna", to_points, f_ok.reshape(2, 6))
   diag = Diagnostics(
       dcm_error=jnp.linalg.norm(aux["xi"] - ref.dcm),
       foot_error=jnp.linalg.norm(dyn.foot_pos - ref.foot_pos, axis=-1),
