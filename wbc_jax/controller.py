@@ -194,8 +194,10 @@ def contact_map(dyn, cfg: WBCConfig, with_points: bool = False):
 
   Returns a dict with
     JT: (nv, n_f) generalized force of the force variables (n_f = 3 n_c for "points", 12 for
-      "wrench": per foot, (f, τ) in the sole frame at the support centre),
+      "wrench": per foot, (f, τ / L) in the sole frame at the support centre),
     half_x, half_y: (2,) support half-lengths ("wrench" only),
+    torque_scale: (2,) L = max(X, Y): the torque variables are τ / L, of the forces' size, so that
+      the force regularization weighs them as it weighs corner forces ("wrench" only),
     to_points: (2, n_c, 3, 6) the least-norm corner forces (world frame) of a sole-frame wrench,
       for the diagnostics ("wrench" and `with_points` only).
 
@@ -211,10 +213,11 @@ def contact_map(dyn, cfg: WBCConfig, with_points: bool = False):
     R = dyn.foot_rot[f]
     centre = jnp.mean(dyn.contact_pos[f], axis=0)
     J_c = jnp.mean(dyn.J_contact[f], axis=0)  # (3, nv)
-    cols.append(jnp.concatenate([R.T @ J_c, R.T @ dyn.J_foot[f, 3:]], axis=0).T)  # (nv, 6)
     r = (dyn.contact_pos[f] - centre) @ R  # (n_c, 3) in the sole frame
     hx.append(jnp.max(jnp.abs(r[:, 0])))
     hy.append(jnp.max(jnp.abs(r[:, 1])))
+    L = jnp.maximum(hx[-1], hy[-1])
+    cols.append(jnp.concatenate([R.T @ J_c, L * (R.T @ dyn.J_foot[f, 3:])], axis=0).T)  # (nv, 6)
     if not with_points:
       continue
     # Grasp map (6, 3 n_c) of sole-frame corner forces; its regularized pseudo-inverse, with the
@@ -224,8 +227,10 @@ def contact_map(dyn, cfg: WBCConfig, with_points: bool = False):
     Gm = jnp.concatenate([jnp.tile(jnp.eye(3, dtype=r.dtype), (1, n_c)),
                           jnp.concatenate(list(skew), axis=1)], axis=0)
     D = Gm.T @ dense_ip.sweep_inverse(Gm @ Gm.T + 1e-6 * jnp.eye(6, dtype=r.dtype), 6)
+    D = D.at[:, 3:].multiply(L)  # of the scaled wrench (f, τ / L)
     to_points.append(jnp.einsum("ab,nbk->nak", R, D.reshape(n_c, 3, 6)))
   out = dict(JT=jnp.concatenate(cols, axis=1), half_x=jnp.stack(hx), half_y=jnp.stack(hy))
+  out["torque_scale"] = jnp.maximum(out["half_x"], out["half_y"])
   if with_points:
     out["to_points"] = jnp.stack(to_points)
   return out
@@ -311,7 +316,8 @@ def build_qp(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
     contact = qplib.contact_wrench_cone(nv, mu_feet, cmap["half_x"], cmap["half_y"],
                                         ref.stance.astype(dtype),
                                         jnp.asarray(n_c * cfg.f_min, dtype),
-                                        jnp.asarray(n_c * cfg.f_max, dtype))
+                                        jnp.asarray(n_c * cfg.f_max, dtype),
+                                        torque_scale=cmap["torque_scale"])
   # Torque limits, each row scaled by its limit.
   torque = qplib.torque_limits(dyn.M[act] / tau_max[:, None], JT_scaled[act] / tau_max[:, None],
                                h[act] / tau_max, jnp.ones_like(tau_max))

@@ -145,7 +145,8 @@ def friction_and_normal_limits(n_contacts: int, nv: int, mu: jax.Array, stance: 
 
 
 def contact_wrench_cone(nv: int, mu: jax.Array, half_x: jax.Array, half_y: jax.Array,
-                        stance: jax.Array, fz_min: jax.Array, fz_max: jax.Array) -> Constraint:
+                        stance: jax.Array, fz_min: jax.Array, fz_max: jax.Array,
+                        torque_scale: jax.Array | None = None) -> Constraint:
   """Contact wrench cone of rectangular feet, 18 rows per foot (in f̃ units).
 
   Each foot's variables are its wrench w = (f_x, f_y, f_z, τ_x, τ_y, τ_z) at the centre of its
@@ -170,6 +171,8 @@ def contact_wrench_cone(nv: int, mu: jax.Array, half_x: jax.Array, half_y: jax.A
     half_x, half_y: (2,) half-lengths of each support rectangle (m; torques in f̃·m units).
     stance: (2,) 1.0 where the foot may carry load, 0.0 in swing.
     fz_min, fz_max: () normal force bounds per stance foot (f̃ units).
+    torque_scale: optional (2,) lengths L: the torque variables are τ / L (default 1), so that
+      they are of the size of the forces in the QP.
   """
   dtype = stance.dtype
   blocks = []
@@ -190,7 +193,10 @@ def contact_wrench_cone(nv: int, mu: jax.Array, half_x: jax.Array, half_y: jax.A
         # τ_z ≤ τ_max:  s1 (Y f_x + μ τ_x) + s2 (X f_y + μ τ_y) − μ(X+Y) f_z + τ_z ≤ 0
         rows.append([s1 * Y, s2 * X, -m * (X + Y), s1 * m, s2 * m, one])
     rows += [[z, z, -one, z, z, z], [z, z, one, z, z, z]]
-    blocks.append(jnp.stack([jnp.stack([jnp.asarray(v, dtype) for v in r]) for r in rows]))
+    block = jnp.stack([jnp.stack([jnp.asarray(v, dtype) for v in r]) for r in rows])
+    if torque_scale is not None:
+      block = block.at[:, 3:].multiply(torque_scale[f])
+    blocks.append(block)
   G_f = jnp.zeros((36, 12), dtype).at[:18, :6].set(blocks[0]).at[18:, 6:].set(blocks[1])
   G = jnp.concatenate([jnp.zeros((36, nv), dtype), G_f], axis=1)
   h = jnp.concatenate([jnp.concatenate([jnp.zeros((16,), dtype),
