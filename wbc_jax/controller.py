@@ -189,17 +189,17 @@ def dcm_law(com, com_vel, dcm_ref, vrp_ref, b, k_xi):
   return xi, v, acc
 
 
-def contact_map(dyn, cfg: WBCConfig, with_points: bool = False):
+def contact_map(dyn, cfg: WBCConfig):
   """The contact force variables' map to generalized forces, and the feet's support geometry.
 
   Returns a dict with
     JT: (nv, n_f) generalized force of the force variables (n_f = 3 n_c for "points", 12 for
       "wrench": per foot, (f, τ / L) in the sole frame at the support centre),
-    half_x, half_y: (2,) support half-lengths ("wrench" only),
+    and, for "wrench" only,
+    offsets: (2, n_c, 3) the contact points about the support centre, in the sole frame,
+    half_x, half_y: (2,) support half-lengths X, Y,
     torque_scale: (2,) L = max(X, Y): the torque variables are τ / L, of the forces' size, so that
-      the force regularization weighs them as it weighs corner forces ("wrench" only),
-    to_points: (2, n_c, 3, 6) the least-norm corner forces (world frame) of a sole-frame wrench,
-      for the diagnostics ("wrench" and `with_points` only).
+      the force regularization weighs them as it weighs corner forces.
 
   The wrench rows are exact for rigid feet: the centre c = mean of the contact points has
   J_c = mean of their Jacobians, and a wrench (f, τ) at c does J_cᵀ R f + J_ωᵀ R τ of work.
@@ -208,32 +208,36 @@ def contact_map(dyn, cfg: WBCConfig, with_points: bool = False):
   n_c = cfg.n_contacts_per_foot
   if cfg.contact_model == "points":
     return dict(JT=dyn.J_contact.reshape(2 * n_c * 3, nv).T)
-  cols, hx, hy, to_points = [], [], [], []
+  centre = jnp.mean(dyn.contact_pos, axis=1, keepdims=True)  # (2, 1, 3)
+  offsets = jnp.einsum("fnk,fka->fna", dyn.contact_pos - centre, dyn.foot_rot)  # (p − c)ᵀ R
+  half_x = jnp.max(jnp.abs(offsets[..., 0]), axis=1)
+  half_y = jnp.max(jnp.abs(offsets[..., 1]), axis=1)
+  L = jnp.maximum(half_x, half_y)
+  Rt = jnp.swapaxes(dyn.foot_rot, 1, 2)
+  J_c = jnp.mean(dyn.J_contact, axis=1)  # (2, 3, nv)
+  J6 = jnp.concatenate([Rt @ J_c, L[:, None, None] * (Rt @ dyn.J_foot[:, 3:])], axis=1)
+  return dict(JT=J6.reshape(12, nv).T, offsets=offsets, half_x=half_x, half_y=half_y,
+              torque_scale=L)
+
+
+def corner_forces(dyn, cmap, wrenches):
+  """Least-norm corner forces (2, n_c, 3), world frame, of the feet's scaled wrenches (2, 6).
+
+  For the diagnostics of the "wrench" model: f = D w with D = Gmᵀ (Gm Gmᵀ + εI)⁻¹, Gm the
+  (6, 3 n_c) grasp map of sole-frame corner forces, inverted with the LAPACK-free sweep (batched
+  LAPACK calls can deadlock jaxlib on small CPUs).
+  """
+  out = []
   for f in range(2):
-    R = dyn.foot_rot[f]
-    centre = jnp.mean(dyn.contact_pos[f], axis=0)
-    J_c = jnp.mean(dyn.J_contact[f], axis=0)  # (3, nv)
-    r = (dyn.contact_pos[f] - centre) @ R  # (n_c, 3) in the sole frame
-    hx.append(jnp.max(jnp.abs(r[:, 0])))
-    hy.append(jnp.max(jnp.abs(r[:, 1])))
-    L = jnp.maximum(hx[-1], hy[-1])
-    cols.append(jnp.concatenate([R.T @ J_c, L * (R.T @ dyn.J_foot[f, 3:])], axis=0).T)  # (nv, 6)
-    if not with_points:
-      continue
-    # Grasp map (6, 3 n_c) of sole-frame corner forces; its regularized pseudo-inverse, with the
-    # LAPACK-free sweep inverse (batched LAPACK calls can deadlock jaxlib on small CPUs).
-    skew = jnp.stack([jnp.cross(jnp.broadcast_to(ri, (3, 3)), jnp.eye(3, dtype=r.dtype)).T
-                      for ri in r])  # (n_c, 3, 3): [r_i]×
-    Gm = jnp.concatenate([jnp.tile(jnp.eye(3, dtype=r.dtype), (1, n_c)),
-                          jnp.concatenate(list(skew), axis=1)], axis=0)
+    r = cmap["offsets"][f]
+    n_c = r.shape[0]
+    eye = jnp.eye(3, dtype=r.dtype)
+    skew = [jnp.cross(jnp.broadcast_to(ri, (3, 3)), eye).T for ri in r]  # [r_i]×
+    Gm = jnp.concatenate([jnp.tile(eye, (1, n_c)), jnp.concatenate(skew, axis=1)], axis=0)
     D = Gm.T @ dense_ip.sweep_inverse(Gm @ Gm.T + 1e-6 * jnp.eye(6, dtype=r.dtype), 6)
-    D = D.at[:, 3:].multiply(L)  # of the scaled wrench (f, τ / L)
-    to_points.append(jnp.einsum("ab,nbk->nak", R, D.reshape(n_c, 3, 6)))
-  out = dict(JT=jnp.concatenate(cols, axis=1), half_x=jnp.stack(hx), half_y=jnp.stack(hy))
-  out["torque_scale"] = jnp.maximum(out["half_x"], out["half_y"])
-  if with_points:
-    out["to_points"] = jnp.stack(to_points)
-  return out
+    w = wrenches[f].at[3:].multiply(cmap["torque_scale"][f])  # (f, τ)
+    out.append((D @ w).reshape(n_c, 3) @ dyn.foot_rot[f].T)
+  return jnp.stack(out)
 
 
 def build_qp(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
@@ -329,12 +333,15 @@ def build_qp(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
   return problem, aux
 
 
-def torques_from_solution(dyn, cfg: WBCConfig, x):
-  """τ = S (M q̈ + h − q_passive − Jᵀ f) for a QP solution x = [q̈, f̃]. Returns (nu,)."""
+def torques_from_solution(dyn, cfg: WBCConfig, x, JT=None):
+  """τ = S (M q̈ + h − q_passive − Jᵀ f) for a QP solution x = [q̈, f̃]. Returns (nu,).
+
+  JT: the (nv, n_f) map of the force variables (`contact_map(dyn, cfg)["JT"]`, computed when None).
+  """
   nv = dyn.qvel.shape[0]
   act = jnp.array(cfg.actuated_dofs)
   f = x[nv:] * dyn.mass * GRAVITY
-  JT = contact_map(dyn, cfg)["JT"]
+  JT = contact_map(dyn, cfg)["JT"] if JT is None else JT
   h = dyn.h - dyn.qfrc_passive
   return (dyn.M[act] @ x[:nv] + h[act] - JT[act] @ f)
 
@@ -361,11 +368,10 @@ def _control(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
   problem, aux = build_qp(dyn, ref, cfg, mu)
   sol = qplib.solve(problem, cfg.iterations, cfg.qp_solver)
   nv = dyn.qvel.shape[0]
-  nc = 2 * cfg.n_contacts_per_foot
   act = jnp.array(cfg.actuated_dofs)
   tau_max = jnp.asarray(cfg.torque_limits, dtype)
   qacc, f_tilde = sol.x[:nv], sol.x[nv:]
-  tau_qp = torques_from_solution(dyn, cfg, sol.x)
+  tau_qp = torques_from_solution(dyn, cfg, sol.x, aux["contact_map"]["JT"])
 
   ok = (sol.finite & jnp.all(jnp.isfinite(tau_qp)) & (sol.eq_residual < cfg.eq_tol)
         & (sol.ineq_violation < cfg.ineq_tol))
@@ -381,9 +387,8 @@ def _control(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
   f_ok = jnp.where(ok, f_tilde, 0.0) * aux["f_scale"]
   if cfg.contact_model == "points":
     forces = f_ok.reshape(2, cfg.n_contacts_per_foot, 3)
-  else:  # least-norm corner forces of each foot's wrench (world frame)
-    to_points = contact_map(dyn, cfg, with_points=True)["to_points"]
-    forces = jnp.einsum("fnak,fk->fna", to_points, f_ok.reshape(2, 6))
+  else:
+    forces = corner_forces(dyn, aux["contact_map"], f_ok.reshape(2, 6))
   diag = Diagnostics(
       dcm_error=jnp.linalg.norm(aux["xi"] - ref.dcm),
       foot_error=jnp.linalg.norm(dyn.foot_pos - ref.foot_pos, axis=-1),

@@ -197,8 +197,7 @@ def contact_wrench_cone(nv: int, mu: jax.Array, half_x: jax.Array, half_y: jax.A
     if torque_scale is not None:
       block = block.at[:, 3:].multiply(torque_scale[f])
     blocks.append(block)
-  G_f = jnp.zeros((36, 12), dtype).at[:18, :6].set(blocks[0]).at[18:, 6:].set(blocks[1])
-  G = jnp.concatenate([jnp.zeros((36, nv), dtype), G_f], axis=1)
+  G = jnp.concatenate([jnp.zeros((36, nv), dtype), jax.scipy.linalg.block_diag(*blocks)], axis=1)
   h = jnp.concatenate([jnp.concatenate([jnp.zeros((16,), dtype),
                                         jnp.stack([-stance[f] * fz_min, stance[f] * fz_max])])
                        for f in range(2)])
