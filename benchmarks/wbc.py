@@ -31,6 +31,7 @@ import robots
 from wbc_jax import controller as C
 from wbc_jax import qp as qplib
 from wbc_jax import walk as W
+from train.wrappers import CPU_QPAX_MAX_BATCH
 
 
 def sample_states(robot_name: str, n: int, seconds: float = 10.0, seed: int = 0):
@@ -55,12 +56,22 @@ def _cast(tree, dtype):
   return jax.tree.map(lambda x: jnp.asarray(x, dtype), tree)
 
 
+def _map_control(cfg):
+  """`jit` of the controller over a leading batch axis. On a CPU, qpax solves run through
+  `lax.map` in chunks of `train.wrappers.CPU_QPAX_MAX_BATCH`: one large `vmap` of them can
+  deadlock jaxlib's CPU LAPACK kernels on a small thread pool (see `train.wrappers`)."""
+  one = lambda d, r: C.control(d, r, cfg)
+  if jax.default_backend() == "cpu" and qplib.resolve_solver(cfg.qp_solver) == "qpax":
+    return jax.jit(lambda d, r: jax.lax.map(lambda a: one(*a), (d, r),
+                                            batch_size=CPU_QPAX_MAX_BATCH))
+  return jax.jit(jax.vmap(one))
+
+
 def reference64(cfg, dyn, ref, piqp_subset=50):
   """qpax float64 torques (the reference), its fallbacks, and PIQP's worst deviation from them."""
   cfg64 = dataclasses.replace(cfg, qp_solver="qpax")
   with jax.enable_x64(True):
-    tau64, diag64 = jax.jit(jax.vmap(lambda d, r: C.control(d, r, cfg64)))(
-        _cast(dyn, jnp.float64), _cast(ref, jnp.float64))
+    tau64, diag64 = _map_control(cfg64)(_cast(dyn, jnp.float64), _cast(ref, jnp.float64))
     tau64 = np.asarray(tau64)
     fallback64 = np.asarray(diag64.fallback)
     build = jax.jit(lambda d, r: C.build_qp(d, r, cfg64)[0])
@@ -81,8 +92,7 @@ def reference64(cfg, dyn, ref, piqp_subset=50):
 
 def accuracy(cfg, dyn, ref, tau64, fallback64):
   """Relative torque error of the float32 controller (with `cfg.qp_solver`) against `tau64`."""
-  ctl = jax.jit(jax.vmap(lambda d, r: C.control(d, r, cfg)))
-  tau32, diag32 = ctl(_cast(dyn, jnp.float32), _cast(ref, jnp.float32))
+  tau32, diag32 = _map_control(cfg)(_cast(dyn, jnp.float32), _cast(ref, jnp.float32))
   tau32 = np.asarray(tau32)
   ok = ~fallback64 & ~np.asarray(diag32.fallback)
   rel = np.abs(tau32 - tau64).max(axis=1) / np.maximum(np.abs(tau64).max(axis=1), 1e-9)
