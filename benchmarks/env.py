@@ -4,7 +4,9 @@
 
 For each robot and batch size it times, steady state (compile reported apart):
   * the full env step (`jax.vmap(env.step)`), in control steps per second;
-  * bare MJX physics of the same model and batch: 5 `mjx.step`s (one control period);
+  * bare MJX physics of the same model and batch: 5 `mjx.step`s (one control period) on the
+    nominal model, and on each env's randomized model ("physics ms (randomized)"); the target
+    ratio is against the nominal one, and the table gives both;
   * the split: physics (5 substeps), planner step, base WBC (forward + dynamics + QP on the nominal
     model), oracle WBC (the same on the randomized model);
   * peak device memory per env (where the backend reports it).
@@ -106,14 +108,16 @@ def main():
            f"QP solver {args.solver}, {args.iterations or 20} iterations, contact model "
            f"{args.contact_model or 'points'}", "",
            "| robot | envs | env ctrl steps/s | env step ms | bare physics steps/s (5 substeps) | "
-           "env / bare | physics ms (randomized) | planner ms | base WBC ms | oracle WBC ms | "
-           "peak mem / env KiB | env compile s | QP fallback base / oracle |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "env / bare | physics ms (randomized) | env / randomized physics | planner ms | "
+           "base WBC ms | oracle WBC ms | peak mem / env KiB | env compile s | "
+           "QP fallback base / oracle |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
   for robot in args.robots.split(","):
     for b in [int(x) for x in args.batches.split(",")]:
       r = bench(robot, b, args.repeats, args.solver, args.iterations, args.contact_model)
       lines.append(f"| {robot} | {b} | {r['env_sps']:,.0f} | {r['env_ms']:.2f} | "
                    f"{r['bare_sps']:,.0f} | {100 * r['ratio']:.0f}% | {r['phys_ms']:.2f} | "
+                   f"{100 * r['phys_ms'] / r['env_ms']:.0f}% | "
                    f"{r['plan_ms']:.2f} | {r['base_ms']:.2f} | {r['oracle_ms']:.2f} | "
                    f"{r['mem_per_env_kb']:.0f} | {r['env_compile']:.0f} | "
                    f"{r['fallback_base']:.3f} / {r['fallback_oracle']:.3f} |")

@@ -11,7 +11,11 @@
 #   PART=env_all   env throughput of the three robots at 1024/4096/16384 envs (issue 5's table)
 # CONTACT=wrench runs PART=qp / env / env_all with the WBC's 30-variable wrench contact model, and
 # ITERS=15 with 15 interior point iterations (both meet the 1e-3 accuracy target on the CPU).
-# Tables and metrics go to $OUT (default ./bench_out).
+# Tables and metrics go to $OUT (default ./bench_out). Nothing comes back from a call whose machine
+# is taken back mid-run, so keep calls short where machines are scarce; the shortest useful ones:
+#   PART=qp CONTACT=wrench SOLVERS=pallas ITERS=15,20 WBC_ROBOTS=h1_2,kangaroo WBC_STATES=200
+#   PART=env CONTACT=wrench ITERS=15
+#   PART=env_all CONTACT=wrench ITERS=15 ENV_BATCHES=4096   (then 1024,16384)
 set -u
 OUT=${OUT:-bench_out}; mkdir -p "$OUT"
 PART=${PART:-qp}
