@@ -26,7 +26,7 @@ from train import env as env_lib
 from train import randomize as R
 
 
-def _time(f, *args, repeats=5):
+def timed(f, *args, repeats=5):
   t0 = time.perf_counter()
   out = f(*args)
   jax.block_until_ready(out)
@@ -36,6 +36,11 @@ def _time(f, *args, repeats=5):
     out = f(*args)
   jax.block_until_ready(out)
   return compile_s, (time.perf_counter() - t0) / repeats, out
+
+
+def physics(model, d):
+  """One control period of bare MJX physics: `SUBSTEPS` `mjx.step`s."""
+  return jax.lax.fori_loop(0, env_lib.SUBSTEPS, lambda _, d: mjx.step(model, d), d)
 
 
 def bench(robot: str, batch: int, repeats: int, solver: str = "qpax", iterations=None,
@@ -49,7 +54,7 @@ def bench(robot: str, batch: int, repeats: int, solver: str = "qpax", iterations
   stats0 = dev.memory_stats() or {}
   step = jax.jit(jax.vmap(env.step))
   actions = jnp.zeros((batch, env.action_size))
-  c_env, t_env, state = _time(step, state, actions, repeats=repeats)
+  c_env, t_env, state = timed(step, state, actions, repeats=repeats)
   stats = dev.memory_stats() or {}
   peak = stats.get("peak_bytes_in_use", 0)
 
@@ -59,18 +64,15 @@ def bench(robot: str, batch: int, repeats: int, solver: str = "qpax", iterations
   in_axes = jax.tree.map(lambda m, n: 0 if getattr(m, "ndim", 0) > getattr(n, "ndim", 0) else None,
                          models, env.mjx_model)
 
-  def physics(model, d):
-    return jax.lax.fori_loop(0, env_lib.SUBSTEPS, lambda _, d: mjx.step(model, d), d)
-
   phys_rand = jax.jit(jax.vmap(physics, in_axes=(in_axes, 0)))
-  c_phys, t_phys, _ = _time(phys_rand, models, state.data, repeats=repeats)
+  c_phys, t_phys, _ = timed(phys_rand, models, state.data, repeats=repeats)
   bare = jax.jit(jax.vmap(lambda d: physics(env.mjx_model, d)))
-  c_bare, t_bare, _ = _time(bare, state.data, repeats=repeats)
+  c_bare, t_bare, _ = timed(bare, state.data, repeats=repeats)
 
   pcfg = env.walker.planner_cfg
   plan = jax.jit(jax.vmap(lambda p, c, t: mjx_dcm.step(pcfg, p, c, t)))
   times = state.info["time"] + env.dt
-  c_plan, t_plan, (_, refs) = _time(plan, state.info["planner"], state.info["command"], times,
+  c_plan, t_plan, (_, refs) = timed(plan, state.info["planner"], state.info["command"], times,
                                     repeats=repeats)
 
   def wbc(model, d, refs):
@@ -78,9 +80,9 @@ def bench(robot: str, batch: int, repeats: int, solver: str = "qpax", iterations
     return env._controller(dyn, refs, None)[0]
 
   base = jax.jit(jax.vmap(lambda d, r: wbc(env.mjx_model, d, r)))
-  c_base, t_base, _ = _time(base, state.data, refs, repeats=repeats)
+  c_base, t_base, _ = timed(base, state.data, refs, repeats=repeats)
   oracle = jax.jit(jax.vmap(wbc, in_axes=(in_axes, 0, 0)))
-  c_orc, t_orc, _ = _time(oracle, models, state.data, refs, repeats=repeats)
+  c_orc, t_orc, _ = timed(oracle, models, state.data, refs, repeats=repeats)
   return dict(robot=robot, batch=batch, env_sps=batch / t_env, env_ms=1e3 * t_env,
               env_compile=c_env, bare_sps=batch / t_bare, bare_ms=1e3 * t_bare,
               phys_ms=1e3 * t_phys, plan_ms=1e3 * t_plan, base_ms=1e3 * t_base,

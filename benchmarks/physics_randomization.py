@@ -7,20 +7,19 @@ nominal one. This times, on the same states (just after reset), the nominal mode
 values passed as a batched model (the cost of batching alone); all randomized fields; the masses
 and inertias alone; the floor friction alone; and the floor friction scaled uniformly (every env
 alike) by 0.5, 0.8 and 1.1; and the nominal and randomized models with the solver's early stop
-off (every env runs all `opt.iterations`). Differences come from the constraint solver's iterations: a
-`while_loop` under `vmap` runs until the slowest env converges (MuJoCo's Newton solver, up to
-`opt.iterations`, stops early on `opt.tolerance`).
+off (every env runs all `opt.iterations`). Differences come from the constraint solver's
+iterations: a `while_loop` under `vmap` runs until the slowest env converges (MuJoCo's Newton
+solver, up to `opt.iterations`, stops early on `opt.tolerance`).
 """
 
 from __future__ import annotations
 
 import argparse
-import time
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
 
+from env import physics, timed  # benchmarks/env.py: 5 substeps of MJX physics; the timer
 from train import env as env_lib
 from train import randomize as R
 
@@ -37,9 +36,6 @@ def main():
   state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), b))
   params = state.info["model_params"]
   nom = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), R.nominal_params(env.mjx_model))
-
-  def physics(model, d):
-    return jax.lax.fori_loop(0, env_lib.SUBSTEPS, lambda _, d: mjx.step(model, d), d)
 
   def with_fields(names):
     def f(p, d):
@@ -70,12 +66,7 @@ def main():
            "| model | ms | vs nominal |", "|---|---|---|"]
   base = None
   for name, f, a in cases:
-    jax.block_until_ready(f(*a))  # compile
-    t0 = time.perf_counter()
-    for _ in range(args.repeats):
-      out = f(*a)
-    jax.block_until_ready(out)
-    ms = 1e3 * (time.perf_counter() - t0) / args.repeats
+    ms = 1e3 * timed(f, *a, repeats=args.repeats)[1]
     base = base or ms
     lines.append(f"| {name} | {ms:.1f} | {ms / base:.2f}x |")
     print(lines[-1], flush=True)
