@@ -143,6 +143,7 @@ def test_cli_tiny_run_then_resume(tmp_path):
   assert any(f.startswith("events") for f in os.listdir(out / "tb"))
   exported = networks_lib.load_exported(str(out / "export"))
   assert exported.config["robot"] == "point_mass_oracle" and exported.config["env_steps"] == 224
+  assert exported.config["env"] == {}  # no model-based controller in this env to record
   _, action = exported.policy_fn(exported.init_carry(), jnp.zeros(6))
   assert action.shape == (2,) and bool(jnp.all(jnp.isfinite(action)))
 

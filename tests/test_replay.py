@@ -150,3 +150,34 @@ def test_video_without_a_writer_is_a_clear_error(capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, mod, None)
   rc = RP.main(["--policy", "base", "--robot", ROBOT, "--seconds", "0.1", "--video", "x.mp4"])
   assert rc == 2 and "--video needs mediapy or imageio" in capsys.readouterr().err
+
+
+def test_exports_carry_the_base_controller_they_were_trained_on(tmp_path, capsys):
+  """Evaluation and replay rebuild the env with the export's contact model and QP budget."""
+  env = env_lib.BipedEnv(ROBOT, residual=True, contact_model="wrench", qp_iterations=15)
+  recorded = env_lib.policy_settings(env)
+  assert recorded == {"contact_model": "wrench", "qp_iterations": 15}
+  assert env_lib.policy_settings(env_lib.BipedEnv(ROBOT))["qp_iterations"] == 20
+  d = _export(tmp_path / "new", env)
+  with open(os.path.join(d, "config.json")) as f:
+    cfg = json.load(f)
+  cfg["env"] = recorded
+  with open(os.path.join(d, "config.json"), "w") as f:
+    json.dump(cfg, f)
+  assert RP.policy_env_options(RP.load_policy(d)) == recorded
+  assert RP.policy_env_options(RP.load_policy("base")) == {}
+  # An export from before the settings were recorded ran with 3D point forces and 20 iterations.
+  legacy = RP.load_policy(_export(tmp_path / "legacy", env))
+  assert RP.policy_env_options(legacy) == {"contact_model": "points", "qp_iterations": 20}
+  # Malformed settings are a clear error, in replay and in evaluation.
+  cfg["env"] = {"contact_model": "wrench", "solver": "x"}
+  with open(os.path.join(d, "config.json"), "w") as f:
+    json.dump(cfg, f)
+  with pytest.raises(RP.ReplayError, match="env settings"):
+    RP.policy_env_options(RP.load_policy(d))
+  from train import evaluate as EV
+  assert EV.main(["--checkpoint", d, "--episodes", "1"]) == 2
+  assert "env settings" in capsys.readouterr().err
+  # The checkpoint's robot is the default; another one is refused before anything runs.
+  assert EV.main(["--checkpoint", d, "--robot", "bruce", "--episodes", "1"]) == 2
+  assert "trained on 'kangaroo', not 'bruce'" in capsys.readouterr().err

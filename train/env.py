@@ -75,6 +75,41 @@ class EnvConfig:
     return int(round(self.episode_seconds / CTRL_DT))
 
 
+# The env settings that shape the base and oracle torques, which a trained residual policy is tied
+# to: `train.run` records them in each export (`policy_settings`), and `train.evaluate` and
+# `train.replay` rebuild the env with them (`export_settings`). Exports written before these were
+# recorded ran with the values of `LEGACY_POLICY_SETTINGS`.
+POLICY_SETTINGS = ("contact_model", "qp_iterations")
+LEGACY_POLICY_SETTINGS = {"contact_model": "points", "qp_iterations": 20}
+
+
+def policy_settings(env: "BipedEnv") -> Dict[str, Any]:
+  """The resolved `POLICY_SETTINGS` of `env` (what its WBC actually runs with)."""
+  w = getattr(env, "walker", None)
+  if w is None:  # an env without the model-based controller
+    return {}
+  w = w.wbc_cfg
+  return {"contact_model": str(w.contact_model), "qp_iterations": int(w.iterations)}
+
+
+def export_settings(config: Dict[str, Any]) -> Dict[str, Any]:
+  """`BipedEnv` options that reproduce the env an export was trained in.
+
+  Args:
+    config: an export's config.json (`train.networks.export_policy`).
+
+  Raises:
+    ValueError: its "env" entry is not a mapping of `POLICY_SETTINGS`.
+  """
+  settings = config.get("env")
+  if settings is None:
+    return dict(LEGACY_POLICY_SETTINGS)
+  if not isinstance(settings, dict) or set(settings) - set(POLICY_SETTINGS):
+    raise ValueError(f"the export's env settings {settings!r} are not a mapping of "
+                     f"{POLICY_SETTINGS}")
+  return dict(settings)
+
+
 def _reward(w_lambda, d):
   w, lam = w_lambda
   return w * jnp.exp(-lam * d)

@@ -116,7 +116,7 @@ def _video(path, env, qpos, alive_steps, fps=30):
 
 def main(argv=None) -> int:
   ap = argparse.ArgumentParser(prog="python -m train.evaluate", description=__doc__.split("\n")[0])
-  ap.add_argument("--robot", default="kangaroo")
+  ap.add_argument("--robot", default=None, help="default: the checkpoint's robot, else kangaroo")
   ap.add_argument("--policy", default="base", choices=POLICIES)
   ap.add_argument("--checkpoint", help="a train.run output DIR (its export/) to evaluate instead")
   ap.add_argument("--beta", type=float, default=1.0)
@@ -128,6 +128,7 @@ def main(argv=None) -> int:
   args = ap.parse_args(argv)
   kw = {}
   policy = args.policy
+  robot = args.robot
   trained_steps = None
   if args.checkpoint:
     import os
@@ -140,11 +141,24 @@ def main(argv=None) -> int:
     except (OSError, ValueError, KeyError) as e:
       print(f"error: cannot load an exported policy from {args.checkpoint}: {e}", file=sys.stderr)
       return 2
-    kw = dict(actor=actor, init_carry=init_carry(), residual=exported.get("residual", True))
+    exported_robot = exported.get("robot")
+    if robot is not None and exported_robot and exported_robot != robot:
+      print(f"error: the checkpoint was trained on {exported_robot!r}, not {robot!r}",
+            file=sys.stderr)
+      return 2
+    robot = robot or exported_robot
+    try:  # the base controller the policy was trained on (contact model, QP iterations)
+      settings = env_lib.export_settings(exported)
+    except ValueError as e:
+      print(f"error: {args.checkpoint}: {e}", file=sys.stderr)
+      return 2
+    kw = dict(actor=actor, init_carry=init_carry(), residual=exported.get("residual", True),
+              env_overrides=settings)
     policy = "learned"
     trained_steps = exported.get("env_steps")
+  robot = robot or "kangaroo"
   try:
-    out = evaluate(args.robot, policy, args.beta, args.episodes, args.seed, args.seconds,
+    out = evaluate(robot, policy, args.beta, args.episodes, args.seed, args.seconds,
                    record_qpos=bool(args.video), **kw)
   except ValueError as e:
     print(f"error: {e}", file=sys.stderr)

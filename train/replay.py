@@ -143,6 +143,21 @@ class Episode:
   reason: Optional[str] = None
 
 
+def policy_env_options(policy: Policy) -> dict:
+  """`BipedEnv` options a policy needs: for an export, the base controller it was trained on
+  (`train.env.export_settings`); none for a scripted policy.
+
+  Raises:
+    ReplayError: the export's recorded env settings are malformed.
+  """
+  if policy.name != "learned":
+    return {}
+  try:
+    return env_lib.export_settings(policy.config)
+  except ValueError as e:
+    raise ReplayError(f"the exported policy: {e}") from None
+
+
 class Replay:
   """`BipedEnv` episodes in C MuJoCo, for a scripted or exported policy.
 
@@ -456,6 +471,7 @@ def replay(robot: str, policy: str = "base", beta: float = 1.0, seconds: float =
     raise ReplayError(f"the exported policy was trained on {exported_robot!r}, not {robot!r}")
   if video:
     _check_video_writer()
+  env_overrides = {**policy_env_options(pol), **env_overrides}
   rep = Replay(robot, pol, beta, seconds, **env_overrides)  # unknown robot: ValueError
   keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
   t0 = time.perf_counter()

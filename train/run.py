@@ -39,6 +39,7 @@ from typing import Any, Dict, List, Optional
 import jax
 
 from train import checkpoint
+from train import env as env_lib
 from train import envs
 from train import networks as networks_lib
 from train import ppo as ppo_lib
@@ -172,7 +173,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         directory, ppo.networks, ts.params["policy"], ts.normalizer["state"],
         cfg.normalize_observations,
         extra_config={"robot": cfg.robot, "method": cfg.method, "residual": cfg.residual,
-                      "env_steps": int(ts.env_steps)})
+                      "env_steps": int(ts.env_steps),
+                      "env": env_lib.policy_settings(getattr(env, "unwrapped", env))})
 
   def save(ts) -> None:
     checkpoint.save(args.out, ts, config_dict)
