@@ -83,7 +83,9 @@ def bench(robot: str, batch: int, repeats: int, solver: str = "qpax", iterations
   c_base, t_base, _ = timed(base, state.data, refs, repeats=repeats)
   oracle = jax.jit(jax.vmap(wbc, in_axes=(in_axes, 0, 0)))
   c_orc, t_orc, _ = timed(oracle, models, state.data, refs, repeats=repeats)
-  return dict(robot=robot, batch=batch, env_sps=batch / t_env, env_ms=1e3 * t_env,
+  wcfg = env.walker.wbc_cfg
+  return dict(robot=robot, batch=batch, contact=wcfg.contact_model, iters=wcfg.iterations,
+              env_sps=batch / t_env, env_ms=1e3 * t_env,
               env_compile=c_env, bare_sps=batch / t_bare, bare_ms=1e3 * t_bare,
               phys_ms=1e3 * t_phys, plan_ms=1e3 * t_plan, base_ms=1e3 * t_base,
               oracle_ms=1e3 * t_orc, ratio=t_bare / t_env,
@@ -102,22 +104,22 @@ def main():
   ap.add_argument("--iterations", type=int, default=None,
                   help="QP iterations of both WBCs (default: the WBC's, 20)")
   ap.add_argument("--contact-model", default=None, choices=("points", "wrench"),
-                  help="the WBCs' contact force model (default: the WBC's, points)")
+                  help="the WBCs' contact force model (default: the robot's; wrench for flat "
+                       "feet, points for line feet)")
   ap.add_argument("--out")
   args = ap.parse_args()
   dev = jax.devices()[0]
   lines = [f"Device: {dev.device_kind} ({dev.platform}); jax {jax.__version__}; "
-           f"QP solver {args.solver}, {args.iterations or 20} iterations, contact model "
-           f"{args.contact_model or 'points'}", "",
-           "| robot | envs | env ctrl steps/s | env step ms | bare physics steps/s (5 substeps) | "
+           f"QP solver {args.solver}", "",
+           "| robot | envs | contact model, QP iterations | env ctrl steps/s | env step ms | bare physics steps/s (5 substeps) | "
            "env / bare | physics ms (randomized) | env / randomized physics | planner ms | "
            "base WBC ms | oracle WBC ms | peak mem / env KiB | env compile s | "
            "QP fallback base / oracle |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
   for robot in args.robots.split(","):
     for b in [int(x) for x in args.batches.split(",")]:
       r = bench(robot, b, args.repeats, args.solver, args.iterations, args.contact_model)
-      lines.append(f"| {robot} | {b} | {r['env_sps']:,.0f} | {r['env_ms']:.2f} | "
+      lines.append(f"| {robot} | {b} | {r['contact']}, {r['iters']} | {r['env_sps']:,.0f} | {r['env_ms']:.2f} | "
                    f"{r['bare_sps']:,.0f} | {100 * r['ratio']:.0f}% | {r['phys_ms']:.2f} | "
                    f"{100 * r['phys_ms'] / r['env_ms']:.0f}% | "
                    f"{r['plan_ms']:.2f} | {r['base_ms']:.2f} | {r['oracle_ms']:.2f} | "

@@ -9,13 +9,12 @@
 #              T_RUN, and returns the newest checkpoint as $OUT/bor_long.tgz; copy that file to
 #              .ckpt/ for the next call. 20M steps at ~20k steps/s is ~17 min of training.
 #   PART=env_all   env throughput of the three robots at 1024/4096/16384 envs (issue 5's table)
-# CONTACT=wrench runs PART=qp / env / env_all with the WBC's 30-variable wrench contact model, and
-# ITERS=15 with 15 interior point iterations (both meet the 1e-3 accuracy target on the CPU).
+# CONTACT=points|wrench and ITERS=N override the robots' defaults for PART=qp / env / env_all
+# (wrench with 15 interior point iterations on flat feet, points with 20 on Bruce's line feet).
 # Tables and metrics go to $OUT (default ./bench_out). Nothing comes back from a call whose machine
-# is taken back mid-run, so keep calls short where machines are scarce; the shortest useful ones:
-#   PART=qp CONTACT=wrench SOLVERS=pallas ITERS=15,20 WBC_ROBOTS=h1_2,kangaroo WBC_STATES=200
-#   PART=env CONTACT=wrench ITERS=15
-#   PART=env_all CONTACT=wrench ITERS=15 ENV_BATCHES=4096   (then 1024,16384)
+# is taken back mid-run, so keep calls short where machines are scarce. Still owed (session 7):
+#   PART=qp SOLVERS=pallas ITERS=14,15 WBC_STATES=1000   (the float32 slack floor on the GPU; 14 its)
+#   PART=env_all ENV_ROBOTS=kangaroo,bruce ENV_BATCHES=4096   (then 1024, then 16384; ~3 min a row)
 set -u
 OUT=${OUT:-bench_out}; mkdir -p "$OUT"
 PART=${PART:-qp}

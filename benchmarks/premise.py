@@ -10,6 +10,9 @@ import json
 from train import evaluate
 
 
+DEFAULT_CONTACT = "the robot's default (wrench for flat feet, points for line feet)"
+
+
 def main():
   ap = argparse.ArgumentParser()
   ap.add_argument("--robots", default="kangaroo,h1_2,bruce")
@@ -20,7 +23,8 @@ def main():
   ap.add_argument("--out")
   ap.add_argument("--jsonl")
   ap.add_argument("--contact-model", choices=("points", "wrench"),
-                  help="the WBCs' contact force model (default: the WBC's, points)")
+                  help="the WBCs' contact force model (default: the robot's; wrench for flat "
+                       "feet, points for line feet)")
   args = ap.parse_args()
   env_overrides = {"contact_model": args.contact_model} if args.contact_model else None
   rows = [(r, p, 1.0) for r in args.robots.split(",") for p in ("oracle", "base")]
@@ -40,7 +44,7 @@ def main():
     if args.out:
       with open(args.out, "w") as f:
         f.write(f"{args.episodes} episodes of 5 s per row, seed {args.seed}, CPU (MJX), "
-                f"contact model {args.contact_model or 'points'}.\n\n"
+                f"contact model {args.contact_model or DEFAULT_CONTACT}.\n\n"
                 + "\n".join(lines) + "\n")
 
 

@@ -254,3 +254,26 @@ def test_walks_with_the_dense_solver():
   assert not out["fell"], out
   assert out["dcm_error_cm_mean"] < 3.0 and out["foot_error_cm_mean"] < 1.0, out
   assert out["qp_fallbacks"] == 0, out
+
+
+def test_float32_slack_floor_removes_the_error_floor_on_hard_walking_qps(monkeypatch):
+  """The three H1-2 walking-state QPs (wrench model) whose float32 torques were the worst of 1,000
+  with qpax's √ε floor on s and z (1.0e-3, 7.8e-4, 7.4e-4 against float64 qpax): with the float32
+  floor `D.FLOAT32_FLOOR` the same 15 iterations come within 2e-4."""
+  data = np.load(Path(__file__).parent / "data" / "h1_2_wrench_hard_qps.npz")
+
+  def worst(floor):
+    monkeypatch.setattr(D, "FLOAT32_FLOOR", floor)
+    errs = []
+    for k in range(3):
+      qp = [jnp.asarray(data[f"{n}{k}"], jnp.float32) for n in ("Q", "q", "A", "b", "G", "h")]
+      x = jax.jit(lambda *a: D.solve(*a, 15).x)(*qp)  # a fresh trace reads the floor
+      tau = data[f"T{k}"] @ np.asarray(x, np.float64) + data[f"t0{k}"]
+      errs.append(np.abs(tau - data[f"tau{k}"]).max() / np.abs(data[f"tau{k}"]).max())
+    return max(errs)
+
+  assert D.slack_floor(jnp.float64) == pytest.approx(np.finfo(np.float64).eps ** 0.5)
+  default = D.slack_floor(jnp.float32)
+  assert default < 1e-4
+  assert worst(float(np.finfo(np.float32).eps) ** 0.5) > 5e-4
+  assert worst(default) < 2e-4

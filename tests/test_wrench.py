@@ -99,7 +99,8 @@ def test_wrench_qp_is_30_variables_and_stands_analytically(h1_wrench):
   np.testing.assert_allclose(tau[:n], mirror * tau[n:], atol=1e-3 * np.abs(tau).max())
   # The same physics as the point model: the torques agree to a few percent of the largest.
   tau_pts, _ = jax.jit(C.control, static_argnums=2)(
-      _cast(dyn, jnp.float32), _cast(ref, jnp.float32), C.WBCConfig.for_robot(r))
+      _cast(dyn, jnp.float32), _cast(ref, jnp.float32),
+      C.WBCConfig.for_robot(r, contact_model="points"))
   assert np.abs(tau - np.asarray(tau_pts)).max() < 0.05 * np.abs(tau).max()
 
 
@@ -128,8 +129,22 @@ def test_config_rejects_unknown_contact_model():
     C.WBCConfig.for_robot(robots.load("bruce"), contact_model="patch")
 
 
-def test_kangaroo_walks_with_wrench_model():
-  out = walk.walk("kangaroo", "0.2,0,0", 2.5, "mujoco", wbc_overrides={"contact_model": "wrench"})
+def test_defaults_are_wrench_for_flat_feet_and_points_for_line_feet():
+  for name, model, iters, n_vars in [("kangaroo", "wrench", 15, 30), ("h1_2", "wrench", 15, 30),
+                                     ("bruce", "points", 20, 28)]:
+    r = robots.load(name)
+    cfg = C.WBCConfig.for_robot(r)
+    assert (cfg.contact_model, cfg.iterations) == (model, iters), name
+    assert r.mj_model.nv + (12 if model == "wrench" else 3 * r.contact_site_ids.size) == n_vars
+  # Overrides win, and the budget follows an overridden model unless it is given too.
+  r = robots.load("h1_2")
+  assert C.WBCConfig.for_robot(r, contact_model="points").iterations == 20
+  assert C.WBCConfig.for_robot(r, iterations=25).iterations == 25
+
+
+def test_kangaroo_walks_with_point_forces_too():
+  # The default (wrench) walks in test_wbc; the paper's point-force QP must keep walking.
+  out = walk.walk("kangaroo", "0.2,0,0", 2.5, "mujoco", wbc_overrides={"contact_model": "points"})
   assert not out["fell"] and out["qp_fallbacks"] == 0
   assert out["dcm_error_cm_mean"] < 3.0 and out["foot_error_cm_mean"] < 1.0
 

@@ -57,7 +57,8 @@ class WBCConfig:
   torque_limits: tuple  # (nu,) Nm
   n_contacts_per_foot: int
   line_foot: bool = False  # the foot touches along its x axis and may roll freely about it
-  contact_model: str = "points"  # "points" (3D force per point) or "wrench" (6D per foot)
+  contact_model: str = "points"  # "points" (3D force per point) or "wrench" (6D per foot);
+  # `for_robot` picks "wrench" for flat (four-point) feet and "points" for line feet
   k_xi: float = 5.0  # K_ξ (1/s), DCM error decays as exp(−K_ξ t)
   foot_omega: float = 40.0
   foot_rot_omega: float = 30.0
@@ -77,7 +78,8 @@ class WBCConfig:
   mu: float = 1.0  # nominal friction coefficient (the caller may pass the model's)
   f_min: float = 0.01  # per stance contact point, as a share of the robot's weight
   f_max: float = 1.5  # per stance contact point, as a share of the robot's weight
-  iterations: int = 20  # fixed interior point budget (see `wbc_jax.qp.solve`)
+  iterations: int = 20  # fixed interior point budget (see `wbc_jax.qp.solve`); `for_robot`: 15
+  # for "wrench", 20 for "points", the smallest budgets within 1e-3 of float64 on walking states
   qp_solver: str = "auto"  # "auto", "qpax", "dense" or "pallas" (see `wbc_jax.qp.solve`)
   eq_tol: float = 1e-3  # accepted equality residual (share of the weight)
   ineq_tol: float = 1e-2  # accepted constraint violation (share of weight / of torque limit)
@@ -96,9 +98,14 @@ class WBCConfig:
         torque_limits=tuple(float(t) for t in robot.torque_limits),
         n_contacts_per_foot=int(robot.n_contacts_per_foot),
         line_foot=robot.foot_type == "line",
+        # The wrench model has the same feasible contact wrenches as four corner pyramids with
+        # half the force variables (30 instead of 42); a line foot has two points and gains nothing.
+        contact_model="points" if robot.foot_type == "line" else "wrench",
         mu=float(m.pair_friction[0, 0]) if m.npair else 1.0,
     )
     kw.update(overrides)
+    if "iterations" not in overrides:
+      kw["iterations"] = 15 if kw["contact_model"] == "wrench" else 20
     cfg = cls(**kw)
     if not cfg.com_height > 0:
       raise ValueError(f"com_height must be positive, got {cfg.com_height}")

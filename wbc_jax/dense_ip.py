@@ -22,8 +22,9 @@ which is solved through the Schur complement on the equalities:
     F = A H⁻¹ Aᵀ,   dy = F⁻¹ (A H⁻¹ p1 − v4),   dx = H⁻¹ (p1 − Aᵀ dy),
     ds = v3 − G dx,   dz = (v2 − z ∘ ds) / s.
 
-The step is 0.99 × the largest α ≤ 1 that keeps s, z > 0; s and z are floored at √ε at the start of
-every step (as qpax does), so that the float32 weights z/s stay bounded.
+The step is 0.99 × the largest α ≤ 1 that keeps s, z > 0; s and z are floored at the start of every
+step, so that the float32 weights z/s stay bounded: at √ε in float64 (as qpax does), and at 3e-5
+in float32, where √ε (3.5e-4) would cap the solution's accuracy (`slack_floor`).
 
 Why this form: qpax on a GPU spends each iteration in dozens of small batched cuSolver/cuBLAS
 Cholesky and triangular-solve launches. Here every operation is one a Pallas Triton kernel can
@@ -252,6 +253,22 @@ def _qmv(Q, x):
                     + [_mtv(Q[j][i], x[j]) for j in range(i)]) for i in range(K))
 
 
+# s and z are floored at the start of every step so that the weights z/s (and with them H's
+# condition) stay bounded. qpax floors at √ε; in float32 that is 3.5e-4, and it is what limits the
+# float32 solution's accuracy on the WBC's QPs: at 15 iterations the torques' max relative error
+# against float64 is 7e-4 with √ε and 3e-5 with 3e-5, and a floor of 1e-5 lets some solves
+# degrade again as iterations go on (Bruce: 4e-2 at 15 iterations). Measured on walking states of
+# all three robots (docs/results.md, "The slack floor").
+FLOAT32_FLOOR = 3e-5
+
+
+def slack_floor(dtype) -> float:
+  """The floor of s and z at each step: `FLOAT32_FLOOR` in float32, √ε in other precisions."""
+  if jnp.dtype(dtype) == jnp.float32:
+    return float(FLOAT32_FLOOR)
+  return float(jnp.finfo(dtype).eps) ** 0.5
+
+
 def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
                 dot: Callable[[jax.Array, jax.Array], jax.Array] = xla_dot,
                 refine: int = 0) -> Result:
@@ -283,7 +300,7 @@ def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
   M = b.shape[0]
   dtype = b.dtype
   p = sum(p_real)
-  floor = float(jnp.finfo(dtype).eps) ** 0.5
+  floor = slack_floor(dtype)
   real = tuple(_iota((hr.shape[0],), 0) < pr for hr, pr in zip(h, p_real))  # not padding
   eq_pad = (_iota((M, M), 0) == _iota((M, M), 1)) & (_iota((M, M), 0) >= m)
   At = tuple(a.T for a in A)
