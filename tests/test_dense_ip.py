@@ -239,13 +239,19 @@ def test_unknown_solver_is_rejected():
 def test_auto_solver_picks_the_kernel_only_for_float32_on_a_gpu():
   assert qplib.resolve_solver("auto", jnp.float32, backend="gpu") == "pallas"
   assert qplib.resolve_solver("auto", jnp.float64, backend="gpu") == "qpax"
-  assert qplib.resolve_solver("auto", jnp.float32, backend="cpu") == "qpax"
+  assert qplib.resolve_solver("auto", jnp.float32, backend="cpu") == "dense"
+  assert qplib.resolve_solver("auto", jnp.float64, backend="cpu") == "dense"
   assert qplib.resolve_solver("dense", jnp.float32, backend="gpu") == "dense"
   assert C.WBCConfig.for_robot(robots.load("bruce")).qp_solver == "auto"
-  # Here (a CPU) "auto" is qpax: the same numbers.
+  # Here (a CPU) "auto" is the dense solver: the same numbers, and no LAPACK call.
   qp = qplib.QP(*[jnp.asarray(a[0], jnp.float32) for a in _batch(28, 6, 44, 1, seed=4)])
   np.testing.assert_array_equal(np.asarray(_solve(qp, 12, "auto").x),
-                                np.asarray(_solve(qp, 12, "qpax").x))
+                                np.asarray(_solve(qp, 12, "dense").x))
+  assert "lapack" not in _solve.lower(qp, 12, "auto").as_text()
+  assert "lapack" in _solve.lower(qp, 12, "qpax").as_text()
+  with qplib.auto_solver("qpax"):  # a pin wins over the backend's choice, for its block only
+    assert qplib.resolve_solver("auto", jnp.float32, backend="gpu") == "qpax"
+  assert qplib.resolve_solver("auto", jnp.float32, backend="cpu") == "dense"
 
 
 def test_walks_with_the_dense_solver():

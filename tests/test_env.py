@@ -163,19 +163,19 @@ def test_nan_state_ends_episode_without_spreading(env_beta0):
   assert np.all(np.isfinite(np.asarray(s2.obs["state"])))
 
 
-def test_vmap_env_keeps_large_cpu_batches_off_lapack():
+def test_cpu_batches_stay_off_lapack():
   from train import wrappers
   from wbc_jax import qp as qplib
   qp = qplib.QP(*[jnp.asarray(a, jnp.float32) for a in _batch_qps(12)])
-  solve = lambda q: qplib.solve(q, 5).x  # "auto"
-  hlo = lambda n: jax.jit(wrappers.vmap_env(solve)).lower(
+  hlo = lambda solve, n: jax.jit(wrappers.vmap_env(solve)).lower(
       jax.tree.map(lambda a: a[:n], qp)).as_text()
-  assert "lapack" in hlo(wrappers.CPU_QPAX_MAX_BATCH)  # small batch: qpax (LAPACK potrf/trsm)
-  assert "lapack" not in hlo(12)  # larger: the dense solver, matrix products only
-  small = jax.jit(jax.vmap(solve))(jax.tree.map(lambda a: a[:8], qp))
-  np.testing.assert_allclose(np.asarray(jax.jit(wrappers.vmap_env(solve))(qp))[:8],
-                             np.asarray(small), rtol=2e-3, atol=2e-3)
-  assert qplib.resolve_solver("auto") == "qpax"  # the override ends with the block
+  auto = lambda q: qplib.solve(q, 5).x  # the env's default
+  assert "lapack" not in hlo(auto, 4) and "lapack" not in hlo(auto, 12)
+  assert "lapack" in hlo(lambda q: qplib.solve(q, 5, "qpax").x, 4)  # what the check catches
+  # The dense solver gives qpax's numbers.
+  np.testing.assert_allclose(np.asarray(jax.jit(wrappers.vmap_env(auto))(qp)),
+                             np.asarray(jax.jit(jax.vmap(lambda q: qplib.solve(q, 5, "qpax").x))(qp)),
+                             rtol=2e-3, atol=2e-3)
   with pytest.raises(ValueError, match="auto_solver"):
     with qplib.auto_solver("auto"):
       pass
@@ -206,9 +206,8 @@ print("ok")
 
 def test_batched_base_and_oracle_solves_do_not_deadlock_on_the_cpu(tmp_path):
   """Two independent batched qpax solves (the env's base and oracle QPs) at batch 64 deadlock
-  jaxlib's CPU LAPACK thread pool on a 2-core machine under a plain `vmap`; under `vmap_env` the
-  "auto" solver is LAPACK-free there. In a subprocess, so that a hang fails the test instead of
-  the suite."""
+  jaxlib's CPU LAPACK thread pool on a 2-core machine; the "auto" solver, which the env uses, is
+  LAPACK-free on a CPU. In a subprocess, so that a hang fails the test instead of the suite."""
   import os
   import subprocess
   import sys
@@ -218,7 +217,7 @@ def test_batched_base_and_oracle_solves_do_not_deadlock_on_the_cpu(tmp_path):
     proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
                           timeout=240)
   except subprocess.TimeoutExpired:
-    pytest.fail("batched qpax solves under vmap_env hung")
+    pytest.fail("batched \"auto\" solves hung")
   assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-2000:]
 
 

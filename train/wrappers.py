@@ -19,7 +19,6 @@ from flax import struct
 import jax
 import jax.numpy as jnp
 
-from wbc_jax import qp as qplib
 
 # Info keys owned by the wrappers; everything else in `info` belongs to the env and is reset with it.
 WRAPPER_INFO_KEYS = ("steps", "truncation", "episode_done", "episode_metrics", "first_data",
@@ -174,28 +173,15 @@ class AutoResetWrapper(Wrapper):
     return state.replace(data=data, obs=obs, info=info)
 
 
-# jaxlib's CPU LAPACK kernels (the Cholesky and triangular solves inside qpax) split a large batch
-# over the host thread pool and block a pool thread until the pieces are done. Two such kernels at
-# once (the env's base and oracle QPs are independent) can take every thread of a small pool and
-# deadlock for good: on 2 cores, two concurrent batches of 32 or 64 qpax solves hang in
-# `lapack_spotrf_ffi` / `lapack_strsm_ffi` (jaxlib 0.10.2), and so did an evaluation of 20 envs
-# run as chunks of 16 and 4. So on a CPU, a batch of more than `CPU_QPAX_MAX_BATCH` envs solves
-# its QPs with the "dense" solver (`wbc_jax.dense_ip`: the same iteration, matrix products only, no
-# LAPACK; the same accuracy, ~2.6x slower than qpax per QP on this CPU) wherever the env's solver
-# is "auto" (the default).
+# An explicit `qp_solver="qpax"` on a CPU calls jaxlib's LAPACK kernels, which can deadlock when
+# two large batches of them run at once (see `wbc_jax.qp.resolve_solver`; "auto" is LAPACK-free
+# there). `benchmarks/wbc.py` runs such solves in chunks of at most this many.
 CPU_QPAX_MAX_BATCH = 8
 
 
 def vmap_env(fn):
-  """`jax.vmap(fn)` over the leading axis of every argument; on a CPU with a batch larger than
-  `CPU_QPAX_MAX_BATCH`, traced with "auto" QP solves meaning "dense" (see above)."""
-  def mapped(*args):
-    n = jax.tree.leaves(args)[0].shape[0]
-    if jax.default_backend() != "cpu" or n <= CPU_QPAX_MAX_BATCH:
-      return jax.vmap(fn)(*args)
-    with qplib.auto_solver("dense"):
-      return jax.vmap(fn)(*args)
-  return mapped
+  """`jax.vmap(fn)` over the leading axis of every argument (the batching of every env here)."""
+  return jax.vmap(fn)
 
 
 class VmapWrapper(Wrapper):

@@ -47,8 +47,8 @@ _AUTO_OVERRIDE: list = []
 
 @contextlib.contextmanager
 def auto_solver(solver: str):
-  """Within this block (while tracing), "auto" means `solver`. `train.wrappers.vmap_env` uses it
-  to keep large CPU batches off jaxlib's LAPACK kernels, which can deadlock (see there)."""
+  """Within this block (while tracing), "auto" means `solver` (e.g. to pin a traced function to
+  one solver whatever the backend)."""
   if solver not in SOLVERS or solver == "auto":
     raise ValueError(f"auto_solver expects one of {SOLVERS[1:]}, got {solver!r}")
   _AUTO_OVERRIDE.append(solver)
@@ -59,16 +59,28 @@ def auto_solver(solver: str):
 
 
 def resolve_solver(solver: str, dtype=jnp.float32, backend: str | None = None) -> str:
-  """The solver "auto" stands for: the one set by an enclosing `auto_solver` block, else the fused
-  kernel ("pallas") for float32 on a GPU, where it is 1.8-2.7x faster than qpax at the same
-  accuracy (docs/results.md), else "qpax" (on a CPU Pallas only interprets, and the kernel is
-  float32). Other names are returned as given."""
+  """The solver "auto" stands for: the one set by an enclosing `auto_solver` block, else
+
+  * on a GPU, the fused kernel ("pallas") for float32, 1.8-2.7x faster than qpax
+    (docs/results.md), and "qpax" in other precisions (the kernel is float32);
+  * on a CPU, "dense": the same Mehrotra iteration as qpax, in XLA. In float32 it is 12-70x more
+    accurate than qpax, whose √ε slack floor caps it (`dense_ip.slack_floor`; max torque error on
+    200 walking states 1.4e-5 / 8.5e-5 / 4.8e-5 against 1.2e-4 / 1.02e-3 / 7.2e-4 for Kangaroo /
+    H1-2 / Bruce), for 0.1-0.3 ms more per single solve (0.72-0.84 against 0.53-0.60 ms). It also
+    calls no LAPACK: jaxlib's CPU LAPACK kernels (qpax's Cholesky and triangular solves) split a
+    large batch over the host thread pool and block a pool thread meanwhile, so two such batches
+    at once (the env's base and oracle QPs) can deadlock a small pool (seen on 2 cores with
+    batches of 32-64, jaxlib 0.10.2).
+
+  Other names are returned as given."""
   if solver != "auto":
     return solver
   if _AUTO_OVERRIDE:
     return _AUTO_OVERRIDE[-1]
   backend = backend or jax.default_backend()
-  return "pallas" if backend == "gpu" and jnp.dtype(dtype) == jnp.float32 else "qpax"
+  if backend == "gpu":
+    return "pallas" if jnp.dtype(dtype) == jnp.float32 else "qpax"
+  return "dense"
 
 
 class Objective(NamedTuple):
@@ -246,7 +258,7 @@ def solve(qp: QP, iterations: int, solver: str = "auto") -> Solution:
     qp: one QP (unbatched; `vmap` this function for a batch).
     iterations: fixed number of interior point steps.
     solver: "auto" (`resolve_solver`: the solver of an enclosing `auto_solver` block, else
-      "pallas" for float32 on a GPU, else "qpax"), "qpax"
+      "pallas" for float32 on a GPU, "qpax" for float64 there, "dense" on a CPU), "qpax"
       (`qpax.solve_qp`, Cholesky-based), "dense" (`dense_ip.solve`: the same
       Mehrotra iteration with explicit sweep inverses, in XLA) or "pallas" (`dense_ip.solve_pallas`:
       that iteration as one fused Pallas Triton kernel). "pallas" is for batched solves: under
