@@ -31,7 +31,10 @@ import robots
 from wbc_jax import controller as C
 from wbc_jax import qp as qplib
 from wbc_jax import walk as W
-from train.wrappers import CPU_QPAX_MAX_BATCH
+
+# On a CPU, qpax's batched LAPACK kernels can deadlock jaxlib's thread pool when two large batches
+# run at once (`wbc_jax.qp.resolve_solver`), so its solves here go in chunks of at most this many.
+CPU_QPAX_MAX_BATCH = 8
 
 
 def sample_states(robot_name: str, n: int, seconds: float = 10.0, seed: int = 0):
@@ -58,8 +61,8 @@ def _cast(tree, dtype):
 
 def _map_control(cfg):
   """`jit` of the controller over a leading batch axis. On a CPU, qpax solves run through
-  `lax.map` in chunks of `train.wrappers.CPU_QPAX_MAX_BATCH`: one large `vmap` of them can
-  deadlock jaxlib's CPU LAPACK kernels on a small thread pool (see `train.wrappers`)."""
+  `lax.map` in chunks of `CPU_QPAX_MAX_BATCH`: one large `vmap` of them can deadlock jaxlib's
+  CPU LAPACK kernels on a small thread pool."""
   one = lambda d, r: C.control(d, r, cfg)
   if jax.default_backend() == "cpu" and qplib.resolve_solver(cfg.qp_solver) == "qpax":
     return jax.jit(lambda d, r: jax.lax.map(lambda a: one(*a), (d, r),

@@ -249,9 +249,6 @@ def test_auto_solver_picks_the_kernel_only_for_float32_on_a_gpu():
                                 np.asarray(_solve(qp, 12, "dense").x))
   assert "lapack" not in _solve.lower(qp, 12, "auto").as_text()
   assert "lapack" in _solve.lower(qp, 12, "qpax").as_text()
-  with qplib.auto_solver("qpax"):  # a pin wins over the backend's choice, for its block only
-    assert qplib.resolve_solver("auto", jnp.float32, backend="gpu") == "qpax"
-  assert qplib.resolve_solver("auto", jnp.float32, backend="cpu") == "dense"
 
 
 def test_walks_with_the_dense_solver():

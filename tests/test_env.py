@@ -164,21 +164,17 @@ def test_nan_state_ends_episode_without_spreading(env_beta0):
 
 
 def test_cpu_batches_stay_off_lapack():
-  from train import wrappers
   from wbc_jax import qp as qplib
   qp = qplib.QP(*[jnp.asarray(a, jnp.float32) for a in _batch_qps(12)])
-  hlo = lambda solve, n: jax.jit(wrappers.vmap_env(solve)).lower(
+  hlo = lambda solve, n: jax.jit(jax.vmap(solve)).lower(
       jax.tree.map(lambda a: a[:n], qp)).as_text()
   auto = lambda q: qplib.solve(q, 5).x  # the env's default
   assert "lapack" not in hlo(auto, 4) and "lapack" not in hlo(auto, 12)
   assert "lapack" in hlo(lambda q: qplib.solve(q, 5, "qpax").x, 4)  # what the check catches
   # The dense solver gives qpax's numbers.
-  np.testing.assert_allclose(np.asarray(jax.jit(wrappers.vmap_env(auto))(qp)),
+  np.testing.assert_allclose(np.asarray(jax.jit(jax.vmap(auto))(qp)),
                              np.asarray(jax.jit(jax.vmap(lambda q: qplib.solve(q, 5, "qpax").x))(qp)),
                              rtol=2e-3, atol=2e-3)
-  with pytest.raises(ValueError, match="auto_solver"):
-    with qplib.auto_solver("auto"):
-      pass
 
 
 def _batch_qps(n):
@@ -192,12 +188,11 @@ _TWO_SOLVES = """
 import sys, jax, jax.numpy as jnp
 sys.path.insert(0, {tests!r})
 from test_dense_ip import _batch
-from train.wrappers import vmap_env
 from wbc_jax import qp as qplib
 qa, qb = [qplib.QP(*[jnp.asarray(a, jnp.float32) for a in _batch(42, 6, 72, 64, seed=s)])
           for s in (1, 2)]
 solve = lambda q: qplib.solve(q, 20).x  # "auto", as in the env
-both = jax.jit(vmap_env(lambda a, b: (solve(a), solve(b))))  # independent, like base and oracle
+both = jax.jit(jax.vmap(lambda a, b: (solve(a), solve(b))))  # independent, like base and oracle
 for _ in range(300):
   jax.block_until_ready(both(qa, qb))
 print("ok")

@@ -8,11 +8,11 @@ import sys
 import jax
 import numpy as np
 
-from train.wrappers import CPU_QPAX_MAX_BATCH
-
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 import wbc as bench  # noqa: E402  pylint: disable=g-import-not-at-top
+
+CPU_QPAX_MAX_BATCH = bench.CPU_QPAX_MAX_BATCH
 
 
 def test_cpu_qpax_chunks_agree_with_dense():

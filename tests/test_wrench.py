@@ -150,7 +150,7 @@ def test_kangaroo_walks_with_point_forces_too():
 
 
 def test_wrench_controller_with_dense_solver_uses_no_lapack(h1_wrench):
-  # The env's large CPU batches rely on this (`train.wrappers.vmap_env`): batched LAPACK calls
+  # The env's CPU batches rely on this ("auto" is "dense" on a CPU): batched LAPACK calls
   # can deadlock jaxlib on small CPUs, and the wrench diagnostics must not bring one back.
   _, dyn, ref, cfg = h1_wrench
   dense = C.WBCConfig.for_robot(robots.load("h1_2"), contact_model="wrench", qp_solver="dense")

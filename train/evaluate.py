@@ -25,7 +25,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from train import env as env_lib
-from train import wrappers
 
 POLICIES = ("base", "oracle", "mbc")
 
@@ -76,7 +75,7 @@ def evaluate(robot: str, policy: str = "base", beta: float = 1.0, episodes: int 
 
   keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
   t0 = time.perf_counter()
-  alive, dcm, foot, ret, done, qpos = jax.device_get(jax.jit(wrappers.vmap_env(run))(keys))
+  alive, dcm, foot, ret, done, qpos = jax.device_get(jax.jit(jax.vmap(run))(keys))
   wall = time.perf_counter() - t0
   alive = np.asarray(alive)  # (E, T): 1 while the episode runs (the terminating step included)
   terminated = (np.asarray(done) * alive).sum(axis=1) > 0

@@ -613,7 +613,7 @@ def make_evaluator(env, networks: networks_lib.PPONetworks, cfg: PPOConfig) -> C
   clip = networks.config.obs_clip
 
   def run(policy_params, normalizer, key):
-    states = wrappers.vmap_env(env.reset)(jax.random.split(key, n))
+    states = jax.vmap(env.reset)(jax.random.split(key, n))
     carry = networks_lib.init_carry(cfg.network, (n,))
     zero = jnp.zeros((n,))
     sums = jax.tree.map(lambda _: zero, states.metrics)
@@ -622,7 +622,7 @@ def make_evaluator(env, networks: networks_lib.PPONetworks, cfg: PPOConfig) -> C
       s, carry, alive, ret, sums = c
       obs = networks_lib.normalize(normalizer["state"], s.obs["state"], clip)
       carry, mean, _ = networks.actor.apply(policy_params, carry, obs)
-      s = wrappers.vmap_env(env.step)(s, mean)
+      s = jax.vmap(env.step)(s, mean)
       finite = lambda x: jnp.where(jnp.isfinite(x), x, 0.0)
       ret = ret + alive * finite(s.reward)
       sums = jax.tree.map(lambda a, m: a + alive * finite(m), sums, s.metrics)

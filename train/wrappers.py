@@ -173,19 +173,8 @@ class AutoResetWrapper(Wrapper):
     return state.replace(data=data, obs=obs, info=info)
 
 
-# An explicit `qp_solver="qpax"` on a CPU calls jaxlib's LAPACK kernels, which can deadlock when
-# two large batches of them run at once (see `wbc_jax.qp.resolve_solver`; "auto" is LAPACK-free
-# there). `benchmarks/wbc.py` runs such solves in chunks of at most this many.
-CPU_QPAX_MAX_BATCH = 8
-
-
-def vmap_env(fn):
-  """`jax.vmap(fn)` over the leading axis of every argument (the batching of every env here)."""
-  return jax.vmap(fn)
-
-
 class VmapWrapper(Wrapper):
-  """Batches a single env over a leading axis of keys / states / actions (`vmap_env`)."""
+  """Batches a single env over a leading axis of keys / states / actions (`jax.vmap`)."""
 
   def __init__(self, env, batch_size: Optional[int] = None):
     super().__init__(env)
@@ -194,10 +183,10 @@ class VmapWrapper(Wrapper):
   def reset(self, rng: jax.Array) -> State:
     if self.batch_size is not None:
       rng = jax.random.split(rng, self.batch_size)
-    return vmap_env(self.env.reset)(rng)
+    return jax.vmap(self.env.reset)(rng)
 
   def step(self, state: State, action: jax.Array) -> State:
-    return vmap_env(self.env.step)(state, action)
+    return jax.vmap(self.env.step)(state, action)
 
 
 def wrap_for_training(env, episode_length: int, action_repeat: int = 1,

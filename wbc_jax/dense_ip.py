@@ -256,9 +256,9 @@ def _qmv(Q, x):
 # s and z are floored at the start of every step so that the weights z/s (and with them H's
 # condition) stay bounded. qpax floors at √ε; in float32 that is 3.5e-4, and it is what limits the
 # float32 solution's accuracy on the WBC's QPs: at 15 iterations the torques' max relative error
-# against float64 is 7e-4 with √ε and 3e-5 with 3e-5, and a floor of 1e-5 lets some solves
-# degrade again as iterations go on (Bruce: 4e-2 at 15 iterations). Measured on walking states of
-# all three robots (docs/results.md, "The slack floor").
+# against float64 is 1.02e-3 with √ε and 8.5e-5 with 3e-5 (H1-2, 1,000 states). The value is
+# empirical: floors of 1e-4 and 1e-5 both let some of Bruce's solves go astray (4.8e-3 to 4.4e-2).
+# Measured on walking states of all three robots (docs/results.md, "The slack floor").
 FLOAT32_FLOOR = 3e-5
 
 

@@ -30,7 +30,6 @@ the default for float32 on a GPU).
 
 from __future__ import annotations
 
-import contextlib
 from typing import NamedTuple
 
 import jax
@@ -42,24 +41,8 @@ from wbc_jax import dense_ip
 SOLVERS = ("auto", "qpax", "dense", "pallas")
 
 
-_AUTO_OVERRIDE: list = []
-
-
-@contextlib.contextmanager
-def auto_solver(solver: str):
-  """Within this block (while tracing), "auto" means `solver` (e.g. to pin a traced function to
-  one solver whatever the backend)."""
-  if solver not in SOLVERS or solver == "auto":
-    raise ValueError(f"auto_solver expects one of {SOLVERS[1:]}, got {solver!r}")
-  _AUTO_OVERRIDE.append(solver)
-  try:
-    yield
-  finally:
-    _AUTO_OVERRIDE.pop()
-
-
 def resolve_solver(solver: str, dtype=jnp.float32, backend: str | None = None) -> str:
-  """The solver "auto" stands for: the one set by an enclosing `auto_solver` block, else
+  """The solver "auto" stands for:
 
   * on a GPU, the fused kernel ("pallas") for float32, 1.8-2.7x faster than qpax
     (docs/results.md), and "qpax" in other precisions (the kernel is float32);
@@ -75,8 +58,6 @@ def resolve_solver(solver: str, dtype=jnp.float32, backend: str | None = None) -
   Other names are returned as given."""
   if solver != "auto":
     return solver
-  if _AUTO_OVERRIDE:
-    return _AUTO_OVERRIDE[-1]
   backend = backend or jax.default_backend()
   if backend == "gpu":
     return "pallas" if jnp.dtype(dtype) == jnp.float32 else "qpax"
@@ -257,8 +238,8 @@ def solve(qp: QP, iterations: int, solver: str = "auto") -> Solution:
   Args:
     qp: one QP (unbatched; `vmap` this function for a batch).
     iterations: fixed number of interior point steps.
-    solver: "auto" (`resolve_solver`: the solver of an enclosing `auto_solver` block, else
-      "pallas" for float32 on a GPU, "qpax" for float64 there, "dense" on a CPU), "qpax"
+    solver: "auto" (`resolve_solver`: "pallas" for float32 on a GPU, "qpax" for float64
+      there, "dense" on a CPU), "qpax"
       (`qpax.solve_qp`, Cholesky-based), "dense" (`dense_ip.solve`: the same
       Mehrotra iteration with explicit sweep inverses, in XLA) or "pallas" (`dense_ip.solve_pallas`:
       that iteration as one fused Pallas Triton kernel). "pallas" is for batched solves: under
