@@ -27,7 +27,7 @@ def main():
                        "feet, points for line feet)")
   args = ap.parse_args()
   env_overrides = {"contact_model": args.contact_model} if args.contact_model else None
-  rows = [(r, p, 1.0) for r in args.robots.split(",") for p in ("oracle", "base")]
+  rows = [(r, p, 1.0) for r in args.robots.split(",") if r for p in ("oracle", "base")]
   rows += [(args.mbc_robot, "mbc", float(b)) for b in args.mbc_betas.split(",") if b]
   lines = ["| robot | policy | beta | success % | DCM cm | foot cm | return | wall s |",
            "|---|---|---|---|---|---|---|---|"]

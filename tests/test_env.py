@@ -230,3 +230,49 @@ def test_contact_model_reaches_both_controllers_and_bad_values_are_rejected():
   assert env_lib.BipedEnv("bruce").walker.wbc_cfg.contact_model == "points"
   with pytest.raises(ValueError, match="contact_model must be one of"):
     env_lib.BipedEnv("bruce", contact_model="patch")
+
+
+def test_mbc_sees_only_its_filtered_state_on_the_nominal_model(env_beta1, monkeypatch):
+  """MBC is a deployed controller: every planner and WBC call in `step_mbc` acts on dynamics of
+  the filtered noisy state on the nominal model, never on the true state or the true model."""
+  env, reset, _ = env_beta1
+  s = jax.tree.map(lambda x: x[0], reset(jax.random.split(jax.random.PRNGKey(1), 1)))
+  made = {}  # id(Dynamics) -> (nominal model?, true qpos?)
+  dynamics = env._dynamics
+
+  def recording_dynamics(model, data, qpos, qvel):
+    dyn = dynamics(model, data, qpos, qvel)
+    made[id(dyn)] = (model is env.mjx_model, qpos is data.qpos)
+    return dyn
+
+  planned, controlled = [], []
+  plan, controller = W.WalkingController.plan, env._controller
+  monkeypatch.setattr(env, "_dynamics", recording_dynamics)
+  monkeypatch.setattr(W.WalkingController, "plan",
+                      lambda self, p, dyn, c, t: (planned.append(made[id(dyn)]),
+                                                  plan(self, p, dyn, c, t))[1])
+  monkeypatch.setattr(env, "_controller",
+                      lambda dyn, refs, mu: (controlled.append((made[id(dyn)], mu is None)),
+                                             controller(dyn, refs, mu))[1])
+  jax.eval_shape(env._step_mbc, s)
+  # The substep (traced once by its fori_loop) plans and controls on the filtered state; the
+  # end of the step plans on it again.
+  assert planned == [(True, False), (True, False)]
+  # Then the env's own base (nominal model, noisy state) and oracle (true model and state, the
+  # true friction) torques, which MBC does not apply but the env's info still carries.
+  assert controlled == [((True, False), True), ((True, False), True), ((False, True), False)]
+
+
+def test_mbc_steps_are_finite_and_filter_the_noise(env_beta1):
+  env, reset, _ = env_beta1
+  s = reset(jax.random.split(jax.random.PRNGKey(2), 2))
+  step = jax.jit(jax.vmap(env.step_mbc))
+  for _ in range(2):
+    s = step(s)
+  for x in (s.obs["state"], s.reward, s.info["mbc_qpos"], s.info["mbc_fifo"]):
+    assert np.all(np.isfinite(np.asarray(x)))
+  assert not np.any(np.asarray(s.done))
+  # The filtered estimate tracks the true state but is not it (sensor noise, filter lag).
+  gap = np.abs(np.asarray(s.info["mbc_qpos"]) - np.asarray(s.data.qpos))[:, 7:]
+  assert 0 < gap.max() < 0.05
+  np.testing.assert_allclose(np.asarray(s.info["time"]), 2 * env_lib.CTRL_DT, atol=1e-6)

@@ -343,9 +343,11 @@ class BipedEnv:
     """The paper's MBC baseline for one control step: the base controller at 1 kHz.
 
     Each 1 ms substep low-pass filters the noisy state (first order, `filter_time_constant` s),
-    runs planner + WBC on the nominal model, and applies the torque computed Δt_delay substeps
-    earlier (a FIFO of the last 5 torques), scaled by α. Same randomization, rewards and
-    termination as `step`.
+    runs planner + WBC on the nominal model and that filtered state (unlike `step`, whose planner
+    is shared with the oracle and so sees the true touchdowns and DCM, MBC is a stand-alone
+    deployed controller and sees nothing privileged), and applies the torque computed Δt_delay
+    substeps earlier (a FIFO of the last 5 torques), scaled by α. Same randomization, rewards and
+    termination as `step`; the rewards and the reported DCM error are against the true state.
     """
     info = dict(state.info)
     rng, k_noise, k_step, k_cmd, k_sub = jax.random.split(info["rng"], 5)
@@ -361,9 +363,11 @@ class BipedEnv:
       q_f = q_f + a * (q_n - q_f)
       q_f = q_f.at[3:7].set(q_f[3:7] / jnp.linalg.norm(q_f[3:7]))
       v_f = v_f + a * (v_n - v_f)
-      dyn_true = self._dynamics(model, d, d.qpos, d.qvel)
-      planner, refs = self.walker.plan(planner, dyn_true, info["command"], t_i)
-      tau_i, _ = self._controller(self._dynamics(self.mjx_model, d, q_f, v_f), refs, None)
+      # The deployed controller's own view: planner (step adjustment, touchdown detection) and
+      # WBC both act on the filtered noisy state, on the nominal model.
+      dyn_f = self._dynamics(self.mjx_model, d, q_f, v_f)
+      planner, refs = self.walker.plan(planner, dyn_f, info["command"], t_i)
+      tau_i, _ = self._controller(dyn_f, refs, None)
       fifo = jnp.concatenate([tau_i[None], fifo[:-1]], axis=0)  # fifo[k]: computed k ms ago
       applied = jnp.clip(fifo[info["delay"]], -self._tau_max, self._tau_max)
       d = mjx.step(model, d.replace(ctrl=info["alpha"] * applied))
@@ -374,11 +378,14 @@ class BipedEnv:
     data, planner, q_f, v_f, fifo, tau = jax.lax.fori_loop(0, SUBSTEPS, substep, carry)
     info.update(planner=planner, mbc_qpos=q_f, mbc_qvel=v_f, mbc_fifo=fifo)
     return self._finish(state, info, rng, k_noise, k_step, k_cmd, model, params, data,
-                        data.qpos, data.qvel, tau)
+                        data.qpos, data.qvel, tau, planner_view=(q_f, v_f))
 
   def _finish(self, state, info, rng, k_noise, k_step, k_cmd, model, params, data, q_obs, v_obs,
-              tau):
-    """Shared end of a control step: command, planner, base and oracle torques, reward, done."""
+              tau, planner_view=None):
+    """Shared end of a control step: command, planner, base and oracle torques, reward, done.
+
+    The planner advances on the true state, unless `planner_view` = (qpos, qvel) gives the
+    state (on the nominal model) it sees instead (MBC's filtered estimate)."""
     t = info["time"] + CTRL_DT
 
     # Commands every `command_period` seconds.
@@ -387,7 +394,9 @@ class BipedEnv:
     command = jnp.where(tick % period == 0, self._sample_command(k_cmd), info["command"])
 
     dyn_true = self._dynamics(model, data, data.qpos, data.qvel)
-    planner, refs = self.walker.plan(info["planner"], dyn_true, command, t)
+    dyn_plan = (dyn_true if planner_view is None
+                else self._dynamics(self.mjx_model, data, *planner_view))
+    planner, refs = self.walker.plan(info["planner"], dyn_plan, command, t)
 
     (qpos_n, qvel_n, tau_b, diag_b, alpha, delay, tau_star, diag_o, e_dcm_b, e_foot_b, e_dcm,
      e_foot, e_rot) = self._base_and_oracle(k_noise, k_step, params, data, dyn_true, refs, q_obs,
