@@ -102,7 +102,7 @@ def main():
   ap.add_argument("--repeats", type=int, default=5)
   ap.add_argument("--solver", default="qpax", help="the WBC's QP solver (qpax, dense, pallas)")
   ap.add_argument("--iterations", type=int, default=None,
-                  help="QP iterations of both WBCs (default: the robot's; 15 with the wrench "
+                  help="QP iterations of both WBCs (default: the robot's; 14 with the wrench "
                        "model, 20 with points)")
   ap.add_argument("--contact-model", default=None, choices=("points", "wrench"),
                   help="the WBCs' contact force model (default: the robot's; wrench for flat "

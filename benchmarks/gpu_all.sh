@@ -10,7 +10,7 @@
 #              .ckpt/ for the next call. 20M steps at ~20k steps/s is ~17 min of training.
 #   PART=env_all   env throughput of the three robots at 1024/4096/16384 envs (issue 5's table)
 # CONTACT=points|wrench and ITERS=N override the robots' defaults for PART=qp / env / env_all
-# (wrench with 15 interior point iterations on flat feet, points with 20 on Bruce's line feet).
+# (wrench with 14 interior point iterations on flat feet, points with 20 on Bruce's line feet).
 # Tables and metrics go to $OUT (default ./bench_out). Nothing comes back from a call whose machine
 # is taken back mid-run, so keep calls short where machines are scarce. Still owed (session 7):
 #   PART=qp SOLVERS=pallas ITERS=14,15 WBC_STATES=1000   (the float32 slack floor on the GPU; 14 its)

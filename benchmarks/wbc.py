@@ -169,7 +169,8 @@ def main():
   ap.add_argument("--solver", default="qpax",
                   help="comma list of QP solvers to compare: qpax, dense, pallas")
   ap.add_argument("--contact-model", default=None, choices=("points", "wrench"),
-                  help="the WBC's contact force model (default: the config's, 'points')")
+                  help="the WBC's contact force model (default: the robot's; wrench for flat "
+                       "feet, points for line feet)")
   ap.add_argument("--repeats", type=int, default=10)
   ap.add_argument("--no-piqp", action="store_true")
   ap.add_argument("--out")

@@ -157,8 +157,9 @@ def test_exports_carry_the_base_controller_they_were_trained_on(tmp_path, capsys
   env = env_lib.BipedEnv(ROBOT, residual=True, contact_model="wrench", qp_iterations=15)
   recorded = env_lib.policy_settings(env)
   assert recorded == {"contact_model": "wrench", "qp_iterations": 15}
+  # The default budget (14) differs from the recorded one, so the round trip below is not vacuous.
   assert env_lib.policy_settings(env_lib.BipedEnv(ROBOT)) == {"contact_model": "wrench",
-                                                               "qp_iterations": 15}
+                                                               "qp_iterations": 14}
   assert env_lib.policy_settings(env_lib.BipedEnv(ROBOT, contact_model="points")) == {
       "contact_model": "points", "qp_iterations": 20}
   d = _export(tmp_path / "new", env)

@@ -78,8 +78,9 @@ class WBCConfig:
   mu: float = 1.0  # nominal friction coefficient (the caller may pass the model's)
   f_min: float = 0.01  # per stance contact point, as a share of the robot's weight
   f_max: float = 1.5  # per stance contact point, as a share of the robot's weight
-  iterations: int = 20  # fixed interior point budget (see `wbc_jax.qp.solve`); `for_robot`: 15
+  iterations: int = 20  # fixed interior point budget (see `wbc_jax.qp.solve`); `for_robot`: 14
   # for "wrench", 20 for "points", the smallest budgets within 1e-3 of float64 on walking states
+  # (float32, the default solvers' 3e-5 slack floor; docs/results.md, "Iteration budget")
   qp_solver: str = "auto"  # "auto", "qpax", "dense" or "pallas" (see `wbc_jax.qp.solve`)
   eq_tol: float = 1e-3  # accepted equality residual (share of the weight)
   ineq_tol: float = 1e-2  # accepted constraint violation (share of weight / of torque limit)
@@ -105,7 +106,7 @@ class WBCConfig:
     )
     kw.update(overrides)
     if "iterations" not in overrides:
-      kw["iterations"] = 15 if kw["contact_model"] == "wrench" else 20
+      kw["iterations"] = 14 if kw["contact_model"] == "wrench" else 20
     cfg = cls(**kw)
     if not cfg.com_height > 0:
       raise ValueError(f"com_height must be positive, got {cfg.com_height}")
