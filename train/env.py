@@ -377,6 +377,9 @@ class BipedEnv:
              info["last_torque"])
     data, planner, q_f, v_f, fifo, tau = jax.lax.fori_loop(0, SUBSTEPS, substep, carry)
     info.update(planner=planner, mbc_qpos=q_f, mbc_qvel=v_f, mbc_fifo=fifo)
+    # The end-of-step planner view is the last substep's filtered state again (the filter updates
+    # at the start of a substep); `_finish` recomputes its dynamics, one forward per control step
+    # on this evaluation-only path, rather than carry a `Dynamics` through the loop.
     return self._finish(state, info, rng, k_noise, k_step, k_cmd, model, params, data,
                         data.qpos, data.qvel, tau, planner_view=(q_f, v_f))
 
