@@ -13,6 +13,19 @@ from train import evaluate
 DEFAULT_CONTACT = "the robot's default (wrench for flat feet, points for line feet)"
 
 
+def metric_cells(r: dict) -> str:
+  """The paper's metrics of one `train.evaluate.evaluate` result as markdown table cells."""
+  d, f = r["dcm_tracking_cm"], r["foot_tracking_cm"]
+  return (f"{r['success_rate']:.0f} | {d[0]:.2f} ± {d[1]:.2f} | {f[0]:.2f} ± {f[1]:.2f} | "
+          f"{r['return']:.0f} | {r['wall_time_s']} |")
+
+
+def append_jsonl(path, r: dict):
+  if path:
+    with open(path, "a") as f:
+      f.write(json.dumps(r) + "\n")
+
+
 def main():
   ap = argparse.ArgumentParser()
   ap.add_argument("--robots", default="kangaroo,h1_2,bruce")
@@ -34,12 +47,8 @@ def main():
   for robot, policy, beta in rows:
     r = evaluate.evaluate(robot, policy, beta, args.episodes, args.seed,
                           env_overrides=env_overrides)
-    if args.jsonl:
-      with open(args.jsonl, "a") as f:
-        f.write(json.dumps(r) + "\n")
-    d, f_ = r["dcm_tracking_cm"], r["foot_tracking_cm"]
-    lines.append(f"| {robot} | {policy} | {beta} | {r['success_rate']:.0f} | {d[0]:.2f} ± {d[1]:.2f} | "
-                 f"{f_[0]:.2f} ± {f_[1]:.2f} | {r['return']:.0f} | {r['wall_time_s']} |")
+    append_jsonl(args.jsonl, r)
+    lines.append(f"| {robot} | {policy} | {beta} | " + metric_cells(r))
     print(lines[-1], flush=True)
     if args.out:
       with open(args.out, "w") as f:

@@ -276,3 +276,17 @@ def test_mbc_steps_are_finite_and_filter_the_noise(env_beta1):
   gap = np.abs(np.asarray(s.info["mbc_qpos"]) - np.asarray(s.data.qpos))[:, 7:]
   assert 0 < gap.max() < 0.05
   np.testing.assert_allclose(np.asarray(s.info["time"]), 2 * env_lib.CTRL_DT, atol=1e-6)
+
+
+def test_mbc_filter_time_constant_comes_from_the_config_and_is_validated(monkeypatch):
+  env = env_lib.BipedEnv("kangaroo", mbc_filter_time_constant=0.02)
+  seen = []
+  monkeypatch.setattr(env, "_step_mbc", lambda s, tc: seen.append(tc) or s)
+  env.step_mbc("state")
+  env.step_mbc("state", 0.001)
+  assert seen == [0.02, 0.001]
+  assert env_lib.EnvConfig().mbc_filter_time_constant == 0.005
+  with pytest.raises(ValueError, match="mbc_filter_time_constant must be >= 0"):
+    env_lib.BipedEnv("kangaroo", mbc_filter_time_constant=-0.001)
+  with pytest.raises(ValueError, match="episode_seconds must be > 0"):
+    env_lib.EnvConfig(episode_seconds=0.0)

@@ -69,6 +69,15 @@ class EnvConfig:
   qp_solver: str = "auto"  # the WBC's QP solver for base and oracle (`wbc_jax.qp.SOLVERS`)
   qp_iterations: Optional[int] = None  # interior-point iterations; None: the WBC's default (20)
   contact_model: Optional[str] = None  # the WBC's "points" or "wrench"; None: its default
+  mbc_filter_time_constant: float = 0.005  # s; MBC's first-order low-pass on its noisy state
+
+  def __post_init__(self):
+    for name in ("episode_seconds", "command_period", "dcm_termination"):
+      if not getattr(self, name) > 0:
+        raise ValueError(f"EnvConfig.{name} must be > 0, got {getattr(self, name)!r}")
+    for name in ("terrain_roughness", "mbc_filter_time_constant"):
+      if not getattr(self, name) >= 0:
+        raise ValueError(f"EnvConfig.{name} must be >= 0, got {getattr(self, name)!r}")
 
   @property
   def episode_length(self) -> int:
@@ -274,8 +283,11 @@ class BipedEnv:
     with jax.default_matmul_precision("highest"):
       return self._step(state, action)
 
-  def step_mbc(self, state: State, filter_time_constant: float = 0.005) -> State:
-    """The paper's MBC baseline for one control step (see `_step_mbc`)."""
+  def step_mbc(self, state: State, filter_time_constant: Optional[float] = None) -> State:
+    """The paper's MBC baseline for one control step (see `_step_mbc`); the filter's time
+    constant defaults to `config.mbc_filter_time_constant`."""
+    if filter_time_constant is None:
+      filter_time_constant = self.config.mbc_filter_time_constant
     with jax.default_matmul_precision("highest"):
       return self._step_mbc(state, filter_time_constant)
 
