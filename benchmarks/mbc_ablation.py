@@ -1,12 +1,13 @@
 """Where MBC's failures come from: MBC under one group of Table I's randomization at a time.
 
     python benchmarks/mbc_ablation.py [--robot kangaroo] [--beta 1.0] [--episodes 10] \
-        [--groups all,none,noise,model,efficiency,delay,all_but_noise] [--filter-ms 5] \
+        [--groups all,none,noise,model,efficiency,delay,all_but_noise] [--filter-ms 5,20] \
         [--out table.md]
 
-Each row runs `train.evaluate` (MBC, the paper's protocol: 5 s episodes, command changed every
-2 s) with the randomization of Table I at level β restricted to one group; every other group is
-switched off (zero noise, nominal model fields, α = 1, no delay). The groups:
+Each row runs `train.evaluate` (MBC, the paper's protocol: 5 s episodes, command changed every 2 s)
+with the randomization of Table I at level β restricted to one group; every other group is switched
+off (zero noise, nominal model fields, α = 1, no delay). `--beta` may list several levels (a β
+sweep). The groups:
 
     noise       sensor noise on torso pose and velocity and on the joints
     model       body mass, joint friction, joint damping and floor friction (the true model)
@@ -58,7 +59,7 @@ def randomization_for(group: str) -> R.Randomization:
 def main():
   ap = argparse.ArgumentParser()
   ap.add_argument("--robot", default="kangaroo")
-  ap.add_argument("--beta", type=float, default=1.0)
+  ap.add_argument("--beta", default="1.0", help="one or more randomization levels, comma-separated")
   ap.add_argument("--episodes", type=int, default=10)
   ap.add_argument("--seed", type=int, default=0)
   ap.add_argument("--groups", default="all,none,noise,model,efficiency,delay,all_but_noise")
@@ -67,20 +68,21 @@ def main():
   ap.add_argument("--jsonl")
   args = ap.parse_args()
   filters = [float(x) for x in args.filter_ms.split(",") if x]
+  betas = [float(x) for x in args.beta.split(",") if x]
   groups = [g for g in args.groups.split(",") if g]
   rands = {g: randomization_for(g) for g in groups}  # fail on a bad group before any compile
-  lines = [f"MBC on {args.robot}, β = {args.beta}, {args.episodes} episodes of 5 s per row, seed "
+  lines = [f"MBC on {args.robot}, {args.episodes} episodes of 5 s per row, seed "
            f"{args.seed}, CPU (MJX). Command: `python benchmarks/mbc_ablation.py --robot "
            f"{args.robot} --beta {args.beta} --groups {args.groups} --filter-ms {args.filter_ms}`.",
-           "", "| randomized | filter ms | success % | DCM cm | foot cm | return | wall s |",
-           "|---|---|---|---|---|---|---|"]
-  for g, ms in [(g, ms) for g in groups for ms in filters]:
-    r = evaluate.evaluate(args.robot, "mbc", args.beta, args.episodes, args.seed,
+           "", "| beta | randomized | filter ms | success % | DCM cm | foot cm | return | wall s |",
+           "|---|---|---|---|---|---|---|---|"]
+  for b, g, ms in [(b, g, ms) for b in betas for g in groups for ms in filters]:
+    r = evaluate.evaluate(args.robot, "mbc", b, args.episodes, args.seed,
                           env_overrides={"randomization": rands[g],
                                          "mbc_filter_time_constant": ms / 1e3})
     r.update(group=g, filter_ms=ms)
     append_jsonl(args.jsonl, r)
-    lines.append(f"| {g} | {ms:g} | " + metric_cells(r))
+    lines.append(f"| {b:g} | {g} | {ms:g} | " + metric_cells(r))
     print(lines[-1], flush=True)
     if args.out:
       with open(args.out, "w") as f:
