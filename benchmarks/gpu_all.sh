@@ -12,10 +12,10 @@
 # CONTACT=points|wrench and ITERS=N override the robots' defaults for PART=qp / env / env_all
 # (wrench with 14 interior point iterations on flat feet, points with 20 on Bruce's line feet).
 # Tables and metrics go to $OUT (default ./bench_out). Nothing comes back from a call whose machine
-# is taken back mid-run, so keep calls short where machines are scarce. Still owed (session 8; no
-# GPU could be started in session 8):
-#   PART=qp SOLVERS=pallas ITERS=14,15 WBC_ROBOTS=h1_2,kangaroo WBC_STATES=1000   (~4 min: the new
-#       default of 14 wrench iterations and the 3e-5 float32 slack floor on the GPU; issue 4)
+# is taken back mid-run, so keep calls short where machines are scarce. Still owed (sessions 8
+# and 9 could start no GPU):
+#   PART=qp SOLVERS=pallas ITERS=14 WBC_ROBOTS=h1_2,kangaroo WBC_STATES=1000   (~3 min: the
+#       default of 14 wrench iterations on the GPU; issue 4's 1M QPs/s target at batch 16384)
 #   PART=env_all ENV_ROBOTS=kangaroo,bruce ENV_BATCHES=4096   (then 1024, then 16384; ~3 min a row)
 set -u
 OUT=${OUT:-bench_out}; mkdir -p "$OUT"
