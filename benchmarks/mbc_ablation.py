@@ -26,6 +26,7 @@ import dataclasses
 from premise import append_jsonl, metric_cells
 from train import evaluate
 from train import randomize as R
+from train.env import EnvConfig
 
 _OFF = {
     "noise": dict(noise_torso_pos=0.0, noise_torso_rot=0.0, noise_lin_vel=0.0, noise_ang_vel=0.0,
@@ -63,7 +64,8 @@ def main():
   ap.add_argument("--episodes", type=int, default=10)
   ap.add_argument("--seed", type=int, default=0)
   ap.add_argument("--groups", default="all,none,noise,model,efficiency,delay,all_but_noise")
-  ap.add_argument("--filter-ms", default="5")
+  ap.add_argument("--filter-ms", default=f"{1e3 * EnvConfig().mbc_filter_time_constant:g}",
+                  help="MBC filter time constants (ms), comma-separated; default: the env's")
   ap.add_argument("--out")
   ap.add_argument("--jsonl")
   args = ap.parse_args()

@@ -254,7 +254,7 @@ def test_mbc_sees_only_its_filtered_state_on_the_nominal_model(env_beta1, monkey
   monkeypatch.setattr(env, "_controller",
                       lambda dyn, refs, mu: (controlled.append((made[id(dyn)], mu is None)),
                                              controller(dyn, refs, mu))[1])
-  jax.eval_shape(env._step_mbc, s)
+  jax.eval_shape(env._step_mbc, s, env.config.mbc_filter_time_constant)
   # The substep (traced once by its fori_loop) plans and controls on the filtered state; the
   # end of the step plans on it again.
   assert planned == [(True, False), (True, False)]
@@ -283,8 +283,7 @@ def test_mbc_filter_time_constant_comes_from_the_config_and_is_validated(monkeyp
   seen = []
   monkeypatch.setattr(env, "_step_mbc", lambda s, tc: seen.append(tc) or s)
   env.step_mbc("state")
-  env.step_mbc("state", 0.001)
-  assert seen == [0.02, 0.001]
+  assert seen == [0.02]
   assert env_lib.EnvConfig().mbc_filter_time_constant == 0.005
   with pytest.raises(ValueError, match="mbc_filter_time_constant must be >= 0"):
     env_lib.BipedEnv("kangaroo", mbc_filter_time_constant=-0.001)

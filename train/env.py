@@ -283,13 +283,11 @@ class BipedEnv:
     with jax.default_matmul_precision("highest"):
       return self._step(state, action)
 
-  def step_mbc(self, state: State, filter_time_constant: Optional[float] = None) -> State:
-    """The paper's MBC baseline for one control step (see `_step_mbc`); the filter's time
-    constant defaults to `config.mbc_filter_time_constant`."""
-    if filter_time_constant is None:
-      filter_time_constant = self.config.mbc_filter_time_constant
+  def step_mbc(self, state: State) -> State:
+    """The paper's MBC baseline for one control step (see `_step_mbc`), filtering with
+    `config.mbc_filter_time_constant`."""
     with jax.default_matmul_precision("highest"):
-      return self._step_mbc(state, filter_time_constant)
+      return self._step_mbc(state, self.config.mbc_filter_time_constant)
 
   def _reset(self, rng: jax.Array) -> State:
     k_model, k_cmd, k_noise, k_step, rng = jax.random.split(rng, 5)
@@ -351,7 +349,7 @@ class BipedEnv:
     return self._finish(state, info, rng, k_noise, k_step, k_cmd, model, params, data, q_obs,
                         v_obs, tau)
 
-  def _step_mbc(self, state: State, filter_time_constant: float = 0.005) -> State:
+  def _step_mbc(self, state: State, filter_time_constant: float) -> State:
     """The paper's MBC baseline for one control step: the base controller at 1 kHz.
 
     Each 1 ms substep low-pass filters the noisy state (first order, `filter_time_constant` s),
