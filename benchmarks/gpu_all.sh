@@ -10,13 +10,13 @@
 #              .ckpt/ for the next call. 20M steps at ~20k steps/s is ~17 min of training.
 #   PART=env_all   env throughput of the three robots at 1024/4096/16384 envs (issue 5's table)
 # CONTACT=points|wrench and ITERS=N override the robots' defaults for PART=qp / env / env_all
-# (wrench with 14 interior point iterations on flat feet, points with 20 on Bruce's line feet).
+# (wrench with 14 interior point iterations on flat feet, points with 18 on Bruce's line feet).
 # Tables and metrics go to $OUT (default ./bench_out). Nothing comes back from a call whose machine
-# is taken back mid-run, so keep calls short where machines are scarce. Still owed (sessions 8
-# and 9 could start no GPU):
-#   PART=qp SOLVERS=pallas ITERS=14 WBC_ROBOTS=h1_2,kangaroo WBC_STATES=1000   (~3 min: the
-#       default of 14 wrench iterations on the GPU; issue 4's 1M QPs/s target at batch 16384)
-#   PART=env_all ENV_ROBOTS=kangaroo,bruce ENV_BATCHES=4096   (then 1024, then 16384; ~3 min a row)
+# is taken back mid-run, so keep calls short where machines are scarce. Session 10 measured
+# PART=qp at 14 iterations (issue 4's target met) and the env rows Kangaroo 4096/16384 and Bruce
+# 16384 (at its old 20 iterations). Still owed:
+#   PART=env_all ENV_ROBOTS=bruce ENV_BATCHES=4096   (then 1024 and 16384, at Bruce's new 18)
+#   PART=env_all ENV_ROBOTS=kangaroo ENV_BATCHES=1024   (~2-3 min a row; one row per call is safest)
 set -u
 OUT=${OUT:-bench_out}; mkdir -p "$OUT"
 PART=${PART:-qp}

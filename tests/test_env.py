@@ -219,7 +219,7 @@ def test_batched_base_and_oracle_solves_do_not_deadlock_on_the_cpu(tmp_path):
 def test_qp_iterations_reach_both_controllers_and_bad_values_are_rejected():
   env = env_lib.BipedEnv("bruce", qp_iterations=15)
   assert env.walker.wbc_cfg.iterations == 15
-  assert env_lib.BipedEnv("bruce").walker.wbc_cfg.iterations == 20
+  assert env_lib.BipedEnv("bruce").walker.wbc_cfg.iterations == 18
   with pytest.raises(ValueError, match="iterations must be >= 1, got 0"):
     env_lib.BipedEnv("bruce", qp_iterations=0)
 
@@ -289,3 +289,33 @@ def test_mbc_filter_time_constant_comes_from_the_config_and_is_validated(monkeyp
     env_lib.BipedEnv("kangaroo", mbc_filter_time_constant=-0.001)
   with pytest.raises(ValueError, match="episode_seconds must be > 0"):
     env_lib.EnvConfig(episode_seconds=0.0)
+
+
+def test_wbc_overrides_reach_the_controller_and_the_export_settings():
+  """`EnvConfig.wbc_overrides` replaces WBC gains for every controller of the env, is recorded in
+  the export settings (JSON lists read back the same) and rejects names and values it cannot use."""
+  default = env_lib.BipedEnv("kangaroo")
+  env = env_lib.BipedEnv("kangaroo", wbc_overrides=[["k_xi", 2]])
+  assert env.config.wbc_overrides == (("k_xi", 2.0),)
+  assert env.walker.wbc_cfg.k_xi == 2.0 and default.walker.wbc_cfg.k_xi == 5.0
+  assert env.walker.wbc_cfg.foot_omega == default.walker.wbc_cfg.foot_omega
+  settings = env_lib.policy_settings(env)
+  assert settings["wbc_overrides"] == [["k_xi", 2.0]]
+  assert "wbc_overrides" not in env_lib.policy_settings(default)  # old exports read the same
+  rebuilt = env_lib.BipedEnv("kangaroo", **env_lib.export_settings({"env": settings}))
+  assert rebuilt.walker.wbc_cfg == env.walker.wbc_cfg
+  assert rebuilt.config.wbc_overrides == env.config.wbc_overrides
+  assert env_lib.EnvConfig(wbc_overrides={"w_com": 3.0}).wbc_overrides == (("w_com", 3.0),)
+  for bad, match in [((("com_height", 1.0),), "not a tunable"), ((("k_xi", -1.0),), ">= 0"),
+                     ((("k_xi", float("nan")),), ">= 0"), ((("k_xi", "x"),), ">= 0"),
+                     ((("k_xi", 1.0), ("k_xi", 2.0)), "twice"), (("k_xi",), "pairs"),
+                     ("k_xi=2", "pairs")]:
+    with pytest.raises(ValueError, match=match):
+      env_lib.EnvConfig(wbc_overrides=bad)
+  assert env_lib.parse_wbc_overrides("k_xi=2, w_com=3") == (("k_xi", 2.0), ("w_com", 3.0))
+  assert env_lib.parse_wbc_overrides("") == ()
+  with pytest.raises(ValueError, match="name=value"):
+    env_lib.parse_wbc_overrides("k_xi")
+  from train import evaluate
+  assert evaluate.main(["--wbc", "foo=1"]) == 2
+  assert evaluate.main(["--wbc", "k_xi=1", "--checkpoint", "nowhere"]) == 2

@@ -131,7 +131,7 @@ def test_config_rejects_unknown_contact_model():
 
 def test_defaults_are_wrench_for_flat_feet_and_points_for_line_feet():
   for name, model, iters, n_vars in [("kangaroo", "wrench", 14, 30), ("h1_2", "wrench", 14, 30),
-                                     ("bruce", "points", 20, 28)]:
+                                     ("bruce", "points", 18, 28)]:
     r = robots.load(name)
     cfg = C.WBCConfig.for_robot(r)
     assert (cfg.contact_model, cfg.iterations) == (model, iters), name

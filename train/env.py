@@ -70,6 +70,9 @@ class EnvConfig:
   qp_iterations: Optional[int] = None  # interior-point iterations; None: the WBC's default (20)
   contact_model: Optional[str] = None  # the WBC's "points" or "wrench"; None: its default
   mbc_filter_time_constant: float = 0.005  # s; MBC's first-order low-pass on its noisy state
+  # (name, value) pairs replacing the WBC's gains and weights for base, oracle and MBC alike
+  # (`wbc_jax.controller.TUNABLE_FIELDS`), e.g. (("k_xi", 2.0),); () keeps `WBCConfig`'s defaults.
+  wbc_overrides: tuple = ()
 
   def __post_init__(self):
     for name in ("episode_seconds", "command_period", "dcm_termination"):
@@ -78,17 +81,67 @@ class EnvConfig:
     for name in ("terrain_roughness", "mbc_filter_time_constant"):
       if not getattr(self, name) >= 0:
         raise ValueError(f"EnvConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+    object.__setattr__(self, "wbc_overrides", _wbc_overrides(self.wbc_overrides))
 
   @property
   def episode_length(self) -> int:
     return int(round(self.episode_seconds / CTRL_DT))
 
 
+def parse_wbc_overrides(text: str) -> tuple:
+  """A command line's `name=value[,name=value]` as `EnvConfig.wbc_overrides` ("": none).
+
+  Raises:
+    ValueError: an item is not name=value, or a name or value `EnvConfig` rejects.
+  """
+  pairs = []
+  for item in (t for t in text.split(",") if t.strip()):
+    name, sep, value = item.partition("=")
+    if not sep:
+      raise ValueError(f"WBC overrides are name=value pairs, got {item!r}")
+    pairs.append((name.strip(), value))
+  return _wbc_overrides(pairs)
+
+
+def _wbc_overrides(pairs) -> tuple:
+  """`EnvConfig.wbc_overrides` as a hashable tuple of (name, float) pairs.
+
+  Accepts a mapping or a sequence of pairs (a JSON list of lists, as an export's config.json holds
+  it). Raises `ValueError` on a name outside `wbc_jax.controller.TUNABLE_FIELDS`, a repeated
+  name, or a value that is not a finite number >= 0.
+  """
+  if isinstance(pairs, dict):
+    items = list(pairs.items())
+  elif isinstance(pairs, (list, tuple)):
+    items = list(pairs)
+  else:
+    raise ValueError(f"EnvConfig.wbc_overrides must be (name, value) pairs, got {pairs!r}")
+  out = []
+  for item in items:
+    if not isinstance(item, (list, tuple)) or len(item) != 2:
+      raise ValueError(f"EnvConfig.wbc_overrides must hold (name, value) pairs, got {item!r}")
+    name, value = item
+    if name not in C.TUNABLE_FIELDS:
+      raise ValueError(f"EnvConfig.wbc_overrides: {name!r} is not a tunable WBC field; choose "
+                       f"from {C.TUNABLE_FIELDS}")
+    if name in dict(out):
+      raise ValueError(f"EnvConfig.wbc_overrides: {name!r} is given twice")
+    try:
+      value = float(value)
+    except (TypeError, ValueError):
+      value = float("nan")
+    if not (np.isfinite(value) and value >= 0):
+      raise ValueError(f"EnvConfig.wbc_overrides: {name} must be a finite number >= 0, got "
+                       f"{item[1]!r}")
+    out.append((str(name), value))
+  return tuple(out)
+
+
 # The env settings that shape the base and oracle torques, which a trained residual policy is tied
 # to: `train.run` records them in each export (`policy_settings`), and `train.evaluate` and
 # `train.replay` rebuild the env with them (`export_settings`). Exports written before these were
 # recorded ran with the values of `LEGACY_POLICY_SETTINGS`.
-POLICY_SETTINGS = ("contact_model", "qp_iterations")
+POLICY_SETTINGS = ("contact_model", "qp_iterations", "wbc_overrides")
 LEGACY_POLICY_SETTINGS = {"contact_model": "points", "qp_iterations": 20}
 
 
@@ -97,8 +150,10 @@ def policy_settings(env: "BipedEnv") -> Dict[str, Any]:
   w = getattr(env, "walker", None)
   if w is None:  # an env without the model-based controller
     return {}
-  w = w.wbc_cfg
-  return {"contact_model": str(w.contact_model), "qp_iterations": int(w.iterations)}
+  out = {"contact_model": str(w.wbc_cfg.contact_model), "qp_iterations": int(w.wbc_cfg.iterations)}
+  if env.config.wbc_overrides:  # recorded only when set, so older exports read the same
+    out["wbc_overrides"] = [list(p) for p in env.config.wbc_overrides]
+  return out
 
 
 def export_settings(config: Dict[str, Any]) -> Dict[str, Any]:
@@ -186,6 +241,7 @@ class BipedEnv:
       wbc["iterations"] = int(config.qp_iterations)
     if config.contact_model is not None:  # validated by `WBCConfig.for_robot`
       wbc["contact_model"] = str(config.contact_model)
+    wbc.update(config.wbc_overrides)
     self.walker = W.WalkingController.for_robot(self.robot, wbc_overrides=wbc)
     m = self.mj_model
     self._qadr = jnp.array(self.walker.wbc_cfg.actuated_qpos)

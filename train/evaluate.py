@@ -1,7 +1,7 @@
 """Evaluate a policy with the paper's protocol.
 
     python -m train.evaluate --robot kangaroo --policy {base,oracle,mbc} --beta 1.0 \
-        --episodes 10 --seed 0 [--json] [--video out.mp4]
+        --episodes 10 --seed 0 [--json] [--video out.mp4] [--wbc k_xi=2]
     python -m train.evaluate --checkpoint DIR ...        # a trained residual / direct policy
 
 Each episode is 5 s of walking under the randomization of Table I at level β, with a random
@@ -124,8 +124,21 @@ def main(argv=None) -> int:
   ap.add_argument("--seconds", type=float, default=5.0)
   ap.add_argument("--json", action="store_true")
   ap.add_argument("--video", help="mp4 of the first episode")
+  ap.add_argument("--wbc", default="", metavar="NAME=VALUE[,...]",
+                  help="WBC gain overrides for a scripted policy (EnvConfig.wbc_overrides), "
+                       "e.g. k_xi=2")
   args = ap.parse_args(argv)
   kw = {}
+  if args.wbc:
+    if args.checkpoint:
+      print("error: --wbc applies to scripted policies; a checkpoint's base controller comes "
+            "from its export", file=sys.stderr)
+      return 2
+    try:
+      kw["env_overrides"] = {"wbc_overrides": env_lib.parse_wbc_overrides(args.wbc)}
+    except ValueError as e:
+      print(f"error: {e}", file=sys.stderr)
+      return 2
   policy = args.policy
   robot = args.robot
   trained_steps = None

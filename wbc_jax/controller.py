@@ -78,9 +78,8 @@ class WBCConfig:
   mu: float = 1.0  # nominal friction coefficient (the caller may pass the model's)
   f_min: float = 0.01  # per stance contact point, as a share of the robot's weight
   f_max: float = 1.5  # per stance contact point, as a share of the robot's weight
-  iterations: int = 20  # fixed interior point budget (see `wbc_jax.qp.solve`); `for_robot`: 14
-  # for "wrench", 20 for "points", the smallest budgets within 1e-3 of float64 on walking states
-  # (float32, the default solvers' 3e-5 slack floor; docs/results.md, "Iteration budget")
+  iterations: int = 20  # fixed interior point budget (see `wbc_jax.qp.solve`); `for_robot`
+  # picks `default_iterations`
   qp_solver: str = "auto"  # "auto", "qpax", "dense" or "pallas" (see `wbc_jax.qp.solve`)
   eq_tol: float = 1e-3  # accepted equality residual (share of the weight)
   ineq_tol: float = 1e-2  # accepted constraint violation (share of weight / of torque limit)
@@ -106,7 +105,7 @@ class WBCConfig:
     )
     kw.update(overrides)
     if "iterations" not in overrides:
-      kw["iterations"] = 14 if kw["contact_model"] == "wrench" else 20
+      kw["iterations"] = default_iterations(kw["contact_model"], kw["line_foot"])
     cfg = cls(**kw)
     if not cfg.com_height > 0:
       raise ValueError(f"com_height must be positive, got {cfg.com_height}")
@@ -121,6 +120,26 @@ class WBCConfig:
   @property
   def b(self) -> float:
     return float(np.sqrt(self.com_height / GRAVITY))
+
+
+def default_iterations(contact_model: str, line_foot: bool) -> int:
+  """The interior point budget `WBCConfig.for_robot` picks (float32, 3e-5 slack floor).
+
+  14 for "wrench" (flat feet) and 18 for "points" on line feet: within 1e-3 of float64 on 1,000
+  walking states with margin (max 3.5e-5 / 7.8e-5 and 2.7e-5 on the H100), and, for the line
+  feet, fewer float32 outliers on perturbed one-foot QPs than 16 or 20 (docs/results.md,
+  "Iteration budget"). 20 for "points" on flat feet, where no smaller budget was checked.
+  """
+  if contact_model == "wrench":
+    return 14
+  return 18 if line_foot else 20
+
+
+# The float gains, weights and tolerances of `WBCConfig` that a user may tune (everything except
+# the robot's geometry, which `for_robot` reads from the model): what `EnvConfig.wbc_overrides`
+# accepts.
+TUNABLE_FIELDS = tuple(f.name for f in dataclasses.fields(WBCConfig)
+                       if f.type in (float, "float") and f.name != "com_height")
 
 
 class TaskReferences(NamedTuple):
