@@ -14,8 +14,8 @@
 # Tables and metrics go to $OUT (default ./bench_out). Nothing comes back from a call whose machine
 # is taken back mid-run, so keep calls short where machines are scarce. Session 10 measured
 # PART=qp at 14 iterations (issue 4's target met) and the env rows Kangaroo 4096/16384 and Bruce
-# 16384 (at its old 20 iterations). Still owed:
-#   PART=env_all ENV_ROBOTS=bruce ENV_BATCHES=4096   (then 1024 and 16384, at Bruce's new 18)
+# 16384 (at its old 20 iterations), and Bruce 1024/4096 at 18. Still owed:
+#   PART=env_all ENV_ROBOTS=bruce ENV_BATCHES=16384   (Bruce at its new 18; 1024/4096 done)
 #   PART=env_all ENV_ROBOTS=kangaroo ENV_BATCHES=1024   (~2-3 min a row; one row per call is safest)
 set -u
 OUT=${OUT:-bench_out}; mkdir -p "$OUT"
