@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wbc_jax import controller as C
+from train import env as env_lib
 from wbc_jax import qp as qplib
 
 
@@ -41,8 +41,8 @@ def main():
                        sol.eq_residual, sol.ineq_violation, sol.finite)
     return sol
 
-  C.qplib.solve = recording_solve  # the controller's only call into the QP solver
-  from train import env as env_lib  # after the hook, so the env's jitted controller records
+  # The controller looks `qplib.solve` up at trace time, so every solve the env jits records.
+  qplib.solve = recording_solve
   env = env_lib.BipedEnv(args.robot, residual=True, beta=args.beta, episode_seconds=5.0)
   cfg = env.walker.wbc_cfg
   reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))

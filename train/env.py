@@ -67,7 +67,8 @@ class EnvConfig:
   terrain_roughness: float = 0.0  # m std of a heightfield; 0 = flat plane (the paper's table)
   randomize_model: bool = True
   qp_solver: str = "auto"  # the WBC's QP solver for base and oracle (`wbc_jax.qp.SOLVERS`)
-  qp_iterations: Optional[int] = None  # interior-point iterations; None: the WBC's default (20)
+  qp_iterations: Optional[int] = None  # interior-point iterations; None: the WBC's default
+  # (`wbc_jax.controller.default_iterations`)
   contact_model: Optional[str] = None  # the WBC's "points" or "wrench"; None: its default
   mbc_filter_time_constant: float = 0.005  # s; MBC's first-order low-pass on its noisy state
   # (name, value) pairs replacing the WBC's gains and weights for base, oracle and MBC alike
