@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU measurements still owed, in the order to run them (each fits one 10-minute device call):
+# The GPU measurements, one PART per 10-minute device call, in the order they were first run:
 #   PART=qp    WBC throughput and float32 error, qpax against the fused Pallas kernel (issue 4)
 #   PART=env   env throughput with the faster solver, at 4096 envs (issue 5)
 #   PART=bor   BOR on Kangaroo to 3M steps with evaluations (issue 6)
@@ -12,11 +12,11 @@
 # CONTACT=points|wrench and ITERS=N override the robots' defaults for PART=qp / env / env_all
 # (wrench with 14 interior point iterations on flat feet, points with 18 on Bruce's line feet).
 # Tables and metrics go to $OUT (default ./bench_out). Nothing comes back from a call whose machine
-# is taken back mid-run, so keep calls short where machines are scarce. Session 10 measured
-# PART=qp at 14 iterations (issue 4's target met) and the env rows Kangaroo 4096/16384 and Bruce
-# 16384 (at its old 20 iterations), and Bruce 1024/4096 at 18. Still owed:
-#   PART=env_all ENV_ROBOTS=bruce ENV_BATCHES=16384   (Bruce at its new 18; 1024/4096 done)
-#   PART=env_all ENV_ROBOTS=kangaroo ENV_BATCHES=1024   (~2-3 min a row; one row per call is safest)
+# is taken back mid-run, so keep calls short where machines are scarce. Every part has been run:
+# session 11 measured the last env rows (Kangaroo at 1024 envs; Bruce at 16384 at its default 18
+# iterations; H1-2 again at 14), each as its own process (about 3-3.5 min a row with its compiles;
+# docs/results/env_h100_session11.md). The multi-GPU scaling run (benchmarks/scaling.py) is
+# still owed, on a multi-GPU machine.
 set -u
 OUT=${OUT:-bench_out}; mkdir -p "$OUT"
 PART=${PART:-qp}

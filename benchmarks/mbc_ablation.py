@@ -88,7 +88,8 @@ def main():
   wbc_flags = "".join(f" --wbc {w}" for w in (args.wbc or []))
   lines = [f"{args.policies} on {args.robot}, {args.episodes} episodes of 5 s per row, seed "
            f"{args.seed}, CPU (MJX). Command: `python benchmarks/mbc_ablation.py --robot "
-           f"{args.robot} --beta {args.beta} --groups {args.groups} --filter-ms {args.filter_ms}"
+           f"{args.robot} --beta {args.beta} --episodes {args.episodes} --seed {args.seed} "
+           f"--groups {args.groups} --filter-ms {args.filter_ms}"
            f" --policies {args.policies}{wbc_flags}`.", "",
            "| WBC | policy | beta | randomized | filter ms | success % | DCM cm | foot cm | return "
            "| wall s |", "|---|---|---|---|---|---|---|---|---|---|"]
