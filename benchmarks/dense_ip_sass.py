@@ -1,8 +1,7 @@
 """Static cost of the fused `wbc_jax.dense_ip` Pallas kernel, without a GPU.
 
     pip install triton          # any recent 3.x; only its compiler is used (no GPU, no torch)
-    python benchmarks/dense_ip_sass.py --sizes 42,6,72 28,6,44 --warps 4,8 [--dot ieee,tf32x3] \
-        [--tiling split,pow2]
+    python benchmarks/dense_ip_sass.py --sizes 42,6,72 28,6,44 --warps 4,8 [--tiling split,pow2]
 
 For each QP size (n, m, p) and Triton `num_warps` it
   1. lowers `dense_ip.solve_batched(backend="pallas")` for CUDA with jax's own Pallas-Triton
@@ -33,7 +32,7 @@ import jax
 import jax.numpy as jnp
 from jax import export
 
-from wbc_jax import dense_ip as D
+from wbc_jax import dense_ip
 
 _COMPILE = r"""
 import sys, triton
@@ -44,8 +43,7 @@ open(sys.argv[3], "w").write(k.asm["ptx"])
 """
 
 
-def triton_ir(n: int, m: int, p: int, iterations: int, dot_precision: str = "ieee",
-              tiling: str = D.TILING) -> str:
+def triton_ir(n: int, m: int, p: int, iterations: int, tiling: str = dense_ip.TILING) -> str:
   """Triton IR (text) of the batched kernel for (n, m, p), from jax's Pallas lowering."""
   from jax._src.pallas.triton import pallas_call_registration as reg
   captured = {}
@@ -61,9 +59,8 @@ def triton_ir(n: int, m: int, p: int, iterations: int, dot_precision: str = "iee
     B = 8
     shapes = [(B, n, n), (B, n), (B, m, n), (B, m), (B, p, n), (B, p)]
     args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
-    fn = jax.jit(lambda *a: D.solve_batched(*a, iterations=iterations, backend="pallas",
-                                            interpret=False, dot_precision=dot_precision,
-                                            tiling=tiling).x)
+    fn = jax.jit(lambda *a: dense_ip.solve_batched(*a, iterations=iterations, backend="pallas",
+                                                   interpret=False, tiling=tiling).x)
     export.export(fn, platforms=["cuda"], disabled_checks=[
         export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])(*args)
   finally:
@@ -135,26 +132,24 @@ def main():
   ap.add_argument("--sizes", nargs="+", default=["42,6,72", "28,6,44"], help="n,m,p per QP")
   ap.add_argument("--warps", default="4,8")
   ap.add_argument("--iterations", type=int, default=20)
-  ap.add_argument("--dot", default="ieee", help="comma list of dot precisions: ieee, tf32x3")
-  ap.add_argument("--tiling", default=D.TILING, help="comma list of tilings: split, pow2")
+  ap.add_argument("--tiling", default=dense_ip.TILING, help="comma list of tilings: split, pow2")
   args = ap.parse_args()
-  print("| n,m,p | tiles n / p | dot | warps | regs | spill st/ld B | sweep pivot instrs | "
+  print("| n,m,p | tiles n / p | warps | regs | spill st/ld B | sweep pivot instrs | "
         "step instrs | warp-instrs per QP |")
-  print("|---|---|---|---|---|---|---|---|---|")
+  print("|---|---|---|---|---|---|---|---|")
   with tempfile.TemporaryDirectory() as tmp:
     for size in args.sizes:
       n, m, p = (int(v) for v in size.split(","))
-      combos = [(t, d, int(w)) for t in args.tiling.split(",") for d in args.dot.split(",")
-                for w in args.warps.split(",")]
-      for tiling, dot, warps in combos:
-        ir = triton_ir(n, m, p, args.iterations, dot, tiling)
-        lay = D.layout_for(n, m, p, tiling)
+      combos = [(t, int(w)) for t in args.tiling.split(",") for w in args.warps.split(",")]
+      for tiling, warps in combos:
+        ir = triton_ir(n, m, p, args.iterations, tiling)
+        lay = dense_ip.layout_for(n, m, p, tiling)
         info, ins = sass(ir, warps, tmp)
         regs = re.search(r"Used (\d+) registers", info).group(1)
         spill = re.search(r"(\d+) bytes spill stores, (\d+) bytes spill loads", info)
         total, parts = estimate(ins, lay.n_real + (m,), args.iterations)
         tiles = f"{'+'.join(map(str, lay.n_tiles))} / {'+'.join(map(str, lay.p_tiles))}"
-        print(f"| {size} | {tiles} | {dot} | {warps} | {regs} | {spill.group(1)}/{spill.group(2)} | "
+        print(f"| {size} | {tiles} | {warps} | {regs} | {spill.group(1)}/{spill.group(2)} | "
               f"{parts['sweep']} | {parts['step']} | {warps * total:,} |", flush=True)
 
 

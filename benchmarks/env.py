@@ -5,8 +5,8 @@
 For each robot and batch size it times, steady state (compile reported apart):
   * the full env step (`jax.vmap(env.step)`), in control steps per second;
   * bare MJX physics of the same model and batch: 5 `mjx.step`s (one control period) on the
-    nominal model, and on each env's randomized model ("physics ms (randomized)"); the target
-    ratio is against the nominal one, and the table gives both;
+    nominal model, and on each env's randomized model ("physics ms (randomized)"); "env / bare"
+    is against the nominal one, and the table gives both ratios;
   * the split: physics (5 substeps), planner step, base WBC (forward + dynamics + QP on the nominal
     model), oracle WBC (the same on the randomized model);
   * peak device memory per env (where the backend reports it).
@@ -22,8 +22,7 @@ import jax.numpy as jnp
 from mujoco import mjx
 
 import mjx_dcm
-from train import env as env_lib
-from train import randomize as R
+from train.envs import biped
 
 
 def timed(f, *args, repeats=5):
@@ -40,13 +39,13 @@ def timed(f, *args, repeats=5):
 
 def physics(model, d):
   """One control period of bare MJX physics: `SUBSTEPS` `mjx.step`s."""
-  return jax.lax.fori_loop(0, env_lib.SUBSTEPS, lambda _, d: mjx.step(model, d), d)
+  return jax.lax.fori_loop(0, biped.SUBSTEPS, lambda _, d: mjx.step(model, d), d)
 
 
 def bench(robot: str, batch: int, repeats: int, solver: str = "qpax", iterations=None,
           contact_model=None):
-  env = env_lib.BipedEnv(robot, beta=1.0, qp_solver=solver, qp_iterations=iterations,
-                         contact_model=contact_model)
+  env = biped.BipedEnv(robot, biped.EnvConfig(beta=1.0, qp_solver=solver,
+                                              qp_iterations=iterations, contact_model=contact_model))
   keys = jax.random.split(jax.random.PRNGKey(0), batch)
   reset = jax.jit(jax.vmap(env.reset))
   state = jax.block_until_ready(reset(keys))
@@ -76,8 +75,8 @@ def bench(robot: str, batch: int, repeats: int, solver: str = "qpax", iterations
                                     repeats=repeats)
 
   def wbc(model, d, refs):
-    dyn = env._dynamics(model, d, d.qpos, d.qvel)
-    return env._controller(dyn, refs, None)[0]
+    dyn = env.dynamics(model, d, d.qpos, d.qvel)
+    return env.tick.controller(dyn, refs, None)[0]
 
   base = jax.jit(jax.vmap(lambda d, r: wbc(env.mjx_model, d, r)))
   c_base, t_base, _ = timed(base, state.data, refs, repeats=repeats)

@@ -2,12 +2,12 @@
 
     python benchmarks/fallbacks.py [--robot bruce] [--envs 8] [--steps 150] [--beta 1.0] [--seed 0]
 
-Runs the base policy (residual 0) of `train.env.BipedEnv` for `--steps` control steps in `--envs`
+Runs the base policy (residual 0) of `train.envs.biped.BipedEnv` for `--steps` control steps in `--envs`
 envs (MJX, this machine's backend) and records, through `jax.debug.callback`, the equality residual,
 the inequality violation and the finite flag of every QP solve, base and oracle alike. The
 controller rejects a solve (and falls back to joint PD with gravity compensation) when it is not
 finite, when the equality residual is ≥ `WBCConfig.eq_tol` or the violation ≥ `ineq_tol`
-(`wbc_jax.controller._control`). Prints the base fallback share over the steps of running episodes
+(`wbc_jax.controller.control`). Prints the base fallback share over the steps of running episodes
 (this raw env does not auto-reset, so a fallen robot's steps are left out) and how the rejected
 solves split between the two tolerances, with percentiles of their residuals (from the steps
 before the first episode ends).
@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from train import env as env_lib
+from train.envs import biped
 from wbc_jax import qp as qplib
 
 
@@ -43,7 +43,7 @@ def main():
 
   # The controller looks `qplib.solve` up at trace time, so every solve the env jits records.
   qplib.solve = recording_solve
-  env = env_lib.BipedEnv(args.robot, residual=True, beta=args.beta, episode_seconds=5.0)
+  env = biped.BipedEnv(args.robot, biped.EnvConfig(beta=args.beta, episode_seconds=5.0))
   cfg = env.walker.wbc_cfg
   reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
   state = reset(jax.random.split(jax.random.PRNGKey(args.seed), args.envs))

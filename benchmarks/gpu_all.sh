@@ -1,22 +1,20 @@
 #!/usr/bin/env bash
-# The GPU measurements, one PART per 10-minute device call, in the order they were first run:
-#   PART=qp    WBC throughput and float32 error, qpax against the fused Pallas kernel (issue 4)
-#   PART=env   env throughput with the faster solver, at 4096 envs (issue 5)
-#   PART=bor   BOR on Kangaroo to 3M steps with evaluations (issue 6)
-#   PART=il / PART=resrl   the other two learning curves (issue 6)
-#   PART=bor_long   BOR to 20M steps over several calls (issue 6's 95% target): each call resumes
-#              from .ckpt/bor_long.tgz when it is carried (carry [".whl", ".ckpt"]), trains until
-#              T_RUN, and returns the newest checkpoint as $OUT/bor_long.tgz; copy that file to
-#              .ckpt/ for the next call. 20M steps at ~20k steps/s is ~17 min of training.
-#   PART=env_all   env throughput of the three robots at 1024/4096/16384 envs (issue 5's table)
+# GPU benchmarks and training runs, one PART per invocation (each under a timeout: T_WBC, T_ENV,
+# T_RUN, 400-540 s by default). Tables, logs and metrics go to $OUT (default ./bench_out).
+#   PART=qp       WBC QP throughput and float32 error (benchmarks/wbc.py) at batches 1024/4096/16384
+#                 for SOLVERS (default pallas,qpax,dense), WBC_ROBOTS and WBC_STATES
+#   PART=env      env throughput (benchmarks/env.py), H1-2 at 4096 envs, QP solver SOLVER (pallas)
+#   PART=env_all  env throughput of the three robots at 1024/4096/16384 envs (ENV_ROBOTS,
+#                 ENV_BATCHES override them)
+#   PART=bor | il | resrl   train.run on Kangaroo, 512 envs, STEPS (3M) control steps, EVALS
+#                 evaluations, EXTRA more train.run flags; copies metrics, config and exports
+#   PART=bor_long BOR to STEPS (20M) steps in several runs: each run resumes from
+#                 .ckpt/bor_long.tgz (and JAX's compilation cache from .ckpt/jaxcache.tgz) when
+#                 present, trains until T_RUN, and writes the newest checkpoint to
+#                 $OUT/bor_long.tgz; copy that file (and jaxcache.tgz) to .ckpt/ to continue.
 # CONTACT=points|wrench and ITERS=N override the robots' defaults for PART=qp / env / env_all
 # (wrench with 14 interior point iterations on flat feet, points with 18 on Bruce's line feet).
-# Tables and metrics go to $OUT (default ./bench_out). Nothing comes back from a call whose machine
-# is taken back mid-run, so keep calls short where machines are scarce. Every part has been run:
-# session 11 measured the last env rows (Kangaroo at 1024 envs; Bruce at 16384 at its default 18
-# iterations; H1-2 again at 14), each as its own process (about 3-3.5 min a row with its compiles;
-# docs/results/env_h100_session11.md). The multi-GPU scaling run (benchmarks/scaling.py) is
-# still owed, on a multi-GPU machine.
+# Measured figures and the exact commands behind them: docs/results.md.
 set -u
 OUT=${OUT:-bench_out}; mkdir -p "$OUT"
 PART=${PART:-qp}
@@ -43,8 +41,8 @@ case "$PART" in
     mkdir -p "$OUT/$PART"
     cp "/tmp/runs/$PART/metrics.jsonl" "/tmp/runs/$PART/config.json" "$OUT/$PART/"
     cp -r "/tmp/runs/$PART/export" "$OUT/$PART/" 2>/dev/null
-    # The checkpoints' policies (~4 MB each; at most 8 files come back, 16 MiB each): evaluate
-    # them afterwards with `python -m train.evaluate --checkpoint DIR/exports/<step>`.
+    # The newest KEEP_EXPORTS (default 3) checkpoints' policies (~4 MB each): evaluate them
+    # afterwards with `python -m train.evaluate --checkpoint DIR/exports/<step>`.
     # The final one is export/ already, unless the run was cut short.
     (cd "/tmp/runs/$PART" && ls exports | sort -n | { if [ -d export ]; then head -n -1; else cat; fi; } \
       | tail -${KEEP_EXPORTS:-3} | sed 's|^|exports/|' | xargs -r tar czf "$OUT/$PART/exports.tgz")
@@ -54,8 +52,8 @@ case "$PART" in
     if [ -f .ckpt/bor_long.tgz ]; then
       mkdir -p "$RUN" && tar xzf .ckpt/bor_long.tgz -C "$RUN" && RESUME=--resume
     fi
-    # JAX's persistent compilation cache travels too (.ckpt/jaxcache.tgz), so that a resumed
-    # call skips most of the ~2 minutes of compiling the training step and the evaluator.
+    # JAX's persistent compilation cache is restored too (.ckpt/jaxcache.tgz), so that a resumed
+    # run skips most of the ~2 minutes of compiling the training step and the evaluator.
     export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache; mkdir -p /tmp/jaxcache
     [ -f .ckpt/jaxcache.tgz ] && tar xzf .ckpt/jaxcache.tgz -C /tmp/jaxcache
     timeout ${T_RUN:-540} python3 -m train.run --robot kangaroo --method bor --num-envs 512 \

@@ -29,8 +29,8 @@ import dataclasses
 
 from premise import append_jsonl, metric_cells
 from train import evaluate
-from train import randomize as R
-from train.env import EnvConfig, parse_wbc_overrides
+from train.envs import randomize
+from train.envs.biped import EnvConfig, parse_wbc_overrides
 
 _OFF = {
     "noise": dict(noise_torso_pos=0.0, noise_torso_rot=0.0, noise_lin_vel=0.0, noise_ang_vel=0.0,
@@ -42,7 +42,7 @@ _OFF = {
 }
 
 
-def randomization_for(group: str) -> R.Randomization:
+def randomization_for(group: str) -> randomize.Randomization:
   """Table I restricted to `group` (see the module docstring)."""
   if group == "all":
     off = []
@@ -58,7 +58,7 @@ def randomization_for(group: str) -> R.Randomization:
   kwargs = {}
   for g in off:
     kwargs.update(_OFF[g])
-  return dataclasses.replace(R.Randomization(), **kwargs)
+  return dataclasses.replace(randomize.Randomization(), **kwargs)
 
 
 def main():
@@ -97,8 +97,8 @@ def main():
           for ms in (filters if p == "mbc" else filters[:1])]
   for w, p, b, g, ms in rows:
     r = evaluate.evaluate(args.robot, p, b, args.episodes, args.seed,
-                          env_overrides={"randomization": rands[g], "wbc_overrides": w,
-                                         "mbc_filter_time_constant": ms / 1e3})
+                          env_config=EnvConfig(randomization=rands[g], wbc_overrides=w,
+                                               mbc_filter_time_constant=ms / 1e3))
     label = ",".join(f"{k}={v:g}" for k, v in w) or "default"
     r.update(group=g, filter_ms=ms, wbc=label)
     append_jsonl(args.jsonl, r)

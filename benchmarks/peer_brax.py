@@ -1,7 +1,7 @@
 """Peer check: our PPO (MLP actor, w_sup = 0) against Brax's `ppo.train` on a Brax env.
 
-Both get the same env, step budget, seeds and PPO hyperparameters, and both final policies are
-scored by one evaluator (deterministic actions, `--eval-envs` episodes of up to
+Both get the same env, number of env steps, seeds and PPO hyperparameters, and both final policies
+are scored by one evaluator (deterministic actions, `--eval-envs` episodes of up to
 `--episode-length` steps on the raw Brax env). Prints a table of final returns.
 
   python benchmarks/peer_brax.py                   # CPU: inverted_double_pendulum, 100k steps
@@ -37,6 +37,7 @@ from brax.training.agents.ppo import networks as brax_ppo_networks
 from brax.training.agents.ppo import train as brax_ppo
 
 from train import ppo as ppo_lib
+from train import trainer
 from train.envs.brax_adapter import BraxEnv
 
 
@@ -78,10 +79,10 @@ def run_ours(args, seed: int):
       **{"network.policy": "mlp", "network.policy_hidden_sizes": (32, 32, 32, 32),
          "network.value_hidden_sizes": (256,) * 5, "network.init_log_std": 0.0})
   t0 = time.time()
-  result = ppo_lib.train(BraxEnv(env), cfg)
+  result = trainer.train(BraxEnv(env), cfg)
   seconds = time.time() - t0
   ts = result.training_state
-  act = ppo_lib.make_policy(result.ppo, ts)
+  act = trainer.make_policy(result.ppo, ts)
   policy = lambda obs: act((), {"state": obs})[1]
   ret = evaluate(env, policy, args.eval_envs, args.episode_length, seed)
   train_return = result.metrics[-1]["episode/return"]

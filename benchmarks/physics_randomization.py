@@ -20,8 +20,8 @@ import jax
 import jax.numpy as jnp
 
 from env import physics, timed  # benchmarks/env.py: 5 substeps of MJX physics; the timer
-from train import env as env_lib
-from train import randomize as R
+from train.envs import biped
+from train.envs import randomize
 
 
 def main():
@@ -31,18 +31,19 @@ def main():
   ap.add_argument("--repeats", type=int, default=10)
   ap.add_argument("--out")
   args = ap.parse_args()
-  env = env_lib.BipedEnv(args.robot, beta=1.0)
+  env = biped.BipedEnv(args.robot, biped.EnvConfig(beta=1.0))
   b = args.batch
   state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), b))
   params = state.info["model_params"]
-  nom = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), R.nominal_params(env.mjx_model))
+  nom = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape),
+                     randomize.nominal_params(env.mjx_model))
 
   def with_fields(names):
     def f(p, d):
       return physics(env.mjx_model.replace(**{n: getattr(p, n) for n in names}), d)
     return jax.jit(jax.vmap(f))
 
-  fields = list(R.ModelParams._fields)
+  fields = list(randomize.ModelParams._fields)
   scaled = lambda s: nom._replace(pair_friction=nom.pair_friction.at[:, :, :2].multiply(s))
   cases = [("nominal model (bare physics)", jax.jit(jax.vmap(lambda d: physics(env.mjx_model, d))),
             (state.data,)),
@@ -58,7 +59,7 @@ def main():
   cases += [("fixed iterations (tolerance 0): nominal",
              jax.jit(jax.vmap(lambda d: physics(fixed, d))), (state.data,)),
             ("fixed iterations (tolerance 0): all randomized",
-             jax.jit(jax.vmap(lambda p, d: physics(R.apply_params(fixed, p), d))),
+             jax.jit(jax.vmap(lambda p, d: physics(randomize.apply_params(fixed, p), d))),
              (params, state.data))]
   dev = jax.devices()[0]
   lines = [f"Device: {dev.device_kind} ({dev.platform}); jax {jax.__version__}; {args.robot}, "

@@ -9,8 +9,8 @@ Python dispatch is not counted. The planner is fed the commands of 16 different 
 changing every 2 s, with contact events off (time-driven touchdowns).
 
 The ratio column is planner time / physics time per batched step, both at the same batch, on
-the same device. The target is < 5 % at batch 16384 on the GPU. (At 200 Hz control and a 1 ms
-physics timestep, one control tick holds 5 physics steps.)
+the same device. (At 200 Hz control and a 1 ms physics timestep, one control tick holds 5 physics
+steps.) Measured figures: docs/results.md.
 """
 
 from __future__ import annotations

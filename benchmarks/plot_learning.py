@@ -3,10 +3,11 @@ evaluations of the mean action, `--set num_evals=N`, as dots), episode length, a
 error |mean - (tau* - tau_b)|.
 
     python benchmarks/plot_learning.py LABEL=runs/bor/metrics.jsonl [LABEL=...] --out docs/curve.png \
-        [--checkpoint-evals LABEL=evals.jsonl] [--smooth N]
+        [--checkpoint-evals LABEL=evals.jsonl] [--smooth N] [--print-series]
 
 `--smooth N` draws the training lines as means over windows of N updates, success and length
 weighted by the number of episodes that finished in each update (`episode/count`).
+`--print-series` also prints every drawn line (panel, label, x, y) as one JSON object a line.
 
 `--checkpoint-evals` adds evaluations made afterwards of a run's saved policies: lines of
 `python -m train.evaluate --checkpoint runs/bor/exports/<step> --json` (they carry `env_steps`),
@@ -50,6 +51,8 @@ def main():
   ap.add_argument("--checkpoint-evals", action="append", default=[], metavar="LABEL=PATH")
   ap.add_argument("--smooth", type=int, default=1, metavar="N",
                   help="mean the training lines over windows of N updates (default 1: raw)")
+  ap.add_argument("--print-series", action="store_true",
+                  help="also print every drawn line as JSON: panel, label, x, y")
   args = ap.parse_args()
   fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
   names = ("success", "episode length (control steps)", "supervised error (N·m, mean |.|)")
@@ -84,6 +87,12 @@ def main():
   axes[1].legend(fontsize=7)
   if args.title:
     fig.suptitle(args.title, fontsize=10)
+  if args.print_series:
+    for ax, name in zip(axes, names):
+      for line in ax.get_lines():
+        print(json.dumps({"panel": name, "label": line.get_label(),
+                          "x": [float(v) for v in line.get_xdata()],
+                          "y": [float(v) for v in line.get_ydata()]}))
   fig.tight_layout()
   fig.savefig(args.out, dpi=110)
   print(f"wrote {args.out}")

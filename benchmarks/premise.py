@@ -1,4 +1,4 @@
-"""The premise of the env issue: oracle walks under full randomization, base does not, and MBC
+"""The premise of the randomized env: oracle walks under full randomization, base does not, and MBC
 degrades with β (the paper's Tables II and IV, scripted rows). Runs `train.evaluate` per row.
 
     python benchmarks/premise.py [--robots kangaroo,h1_2,bruce] [--episodes 10] [--out table.md]
@@ -8,6 +8,7 @@ import argparse
 import json
 
 from train import evaluate
+from train.envs.biped import EnvConfig
 
 
 DEFAULT_CONTACT = "the robot's default (wrench for flat feet, points for line feet)"
@@ -39,14 +40,14 @@ def main():
                   help="the WBCs' contact force model (default: the robot's; wrench for flat "
                        "feet, points for line feet)")
   args = ap.parse_args()
-  env_overrides = {"contact_model": args.contact_model} if args.contact_model else None
+  env_config = EnvConfig(contact_model=args.contact_model or None)
   rows = [(r, p, 1.0) for r in args.robots.split(",") if r for p in ("oracle", "base")]
   rows += [(args.mbc_robot, "mbc", float(b)) for b in args.mbc_betas.split(",") if b]
   lines = ["| robot | policy | beta | success % | DCM cm | foot cm | return | wall s |",
            "|---|---|---|---|---|---|---|---|"]
   for robot, policy, beta in rows:
     r = evaluate.evaluate(robot, policy, beta, args.episodes, args.seed,
-                          env_overrides=env_overrides)
+                          env_config=env_config)
     append_jsonl(args.jsonl, r)
     lines.append(f"| {robot} | {policy} | {beta} | " + metric_cells(r))
     print(lines[-1], flush=True)

@@ -29,6 +29,7 @@ from typing import Any, Dict, List
 import jax
 
 from train import envs
+from train import parallel
 from train import ppo as ppo_lib
 
 
@@ -37,8 +38,8 @@ def bench(robot: str, num_devices: int, envs_per_device: int, updates: int, meth
   """Times `updates` training steps on `num_devices` local devices (of every process)."""
   cfg = ppo_lib.make_config(method, robot=robot, num_envs=num_devices * envs_per_device,
                             **overrides)
-  env = envs.make(cfg.robot, residual=cfg.residual, **cfg.env_kwargs)
-  ppo = ppo_lib.make_ppo(env, cfg, ppo_lib.resolve_devices(num_devices))
+  env = envs.make(cfg.robot, cfg.env, residual=cfg.residual)
+  ppo = ppo_lib.make_ppo(env, cfg, parallel.resolve_devices(num_devices))
   ts = ppo.init(jax.random.PRNGKey(cfg.seed))
   rs = ppo.reset(jax.random.PRNGKey(cfg.seed + 1))
   t0 = time.perf_counter()
@@ -83,7 +84,7 @@ def main() -> None:
   p.add_argument("--out", default=None, help="also write the table (markdown) here")
   args = p.parse_args()
   if args.distributed:
-    ppo_lib.initialize_distributed()
+    parallel.initialize_distributed()
   overrides = dict(item.split("=", 1) for item in args.set)
   available = jax.local_device_count()
   counts = [int(c) for c in args.counts.split(",") if c.strip()]

@@ -1,4 +1,4 @@
-"""Walking targets of the WBC issue: every robot, five commands, 10 s each, one backend.
+"""Walking with the model-based controller: every robot, five commands, 10 s each, one backend.
 
     python benchmarks/walking.py --backend mujoco [--robots kangaroo,h1_2,bruce] [--out table.md] \
         [--iterations N] [--solver qpax|dense|pallas]
@@ -28,7 +28,7 @@ def main():
   ap.add_argument("--seconds", type=float, default=10.0)
   ap.add_argument("--out")
   ap.add_argument("--jsonl")
-  ap.add_argument("--iterations", type=int, help="override the WBC's QP iteration budget")
+  ap.add_argument("--iterations", type=int, help="override the WBC's QP iteration count")
   ap.add_argument("--solver", help="override the WBC's QP solver")
   ap.add_argument("--contact-model", choices=("points", "wrench"),
                   help="override the WBC's contact force model")

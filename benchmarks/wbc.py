@@ -7,7 +7,7 @@ For each robot it
   1. walks 10 s in C MuJoCo with the controller and samples `--states` control ticks
      (dynamics + references),
   2. solves each sampled QP in float32 (the production path) with each `--solver`, and in float64
-     with qpax (the reference, `--ref-iterations` steps, default the same budget), and reports the
+     with qpax (the reference, `--ref-iterations` steps, default the same count), and reports the
      torque error |τ32 − τ64|∞ / |τ64|∞ (max, p99, mean), with PIQP in float64 on a subset,
   3. times `jit(vmap(control))` at each batch size (states tiled to the batch) for each solver,
      steady state only (compile time reported apart), as QPs per second,
@@ -28,27 +28,24 @@ import jax.numpy as jnp
 import numpy as np
 
 import robots
-from wbc_jax import controller as C
+from wbc_jax import batch
+from wbc_jax import controller
 from wbc_jax import qp as qplib
-from wbc_jax import walk as W
-
-# On a CPU, qpax's batched LAPACK kernels can deadlock jaxlib's thread pool when two large batches
-# run at once (`wbc_jax.qp.resolve_solver`), so its solves here go in chunks of at most this many.
-CPU_QPAX_MAX_BATCH = 8
+from wbc_jax import walking
 
 
 def sample_states(robot_name: str, n: int, seconds: float = 10.0, seed: int = 0):
   """(dyn_batch, ref_batch) of n control ticks of a walk (numpy float64, leading axis n)."""
   robot = robots.load(robot_name)
-  ctl = W.WalkingController.for_robot(robot)
-  schedule = W.parse_commands("0.2,0,0;3:0.1,0.05,0.2;6:0,0,0;8:0.2,-0.05,-0.2")
+  ctl = walking.WalkingController.for_robot(robot)
+  schedule = walking.parse_commands("0.2,0,0;3:0.1,0.05,0.2;6:0,0,0;8:0.2,-0.05,-0.2")
   dyns, refs = [], []
 
   def record(dyn, r):
     dyns.append(dyn)
-    refs.append(jax.tree.map(np.asarray, W.task_references(r)))
+    refs.append(jax.tree.map(np.asarray, walking.task_references(r)))
 
-  W.run_mujoco(robot, ctl, schedule, seconds, on_tick=record)
+  walking.run_mujoco(robot, ctl, schedule, seconds, on_tick=record)
   rng = np.random.default_rng(seed)
   idx = rng.choice(len(dyns), size=n, replace=len(dyns) < n)
   stack = lambda xs: jax.tree.map(lambda *a: np.stack(a), *[xs[i] for i in idx])
@@ -59,15 +56,10 @@ def _cast(tree, dtype):
   return jax.tree.map(lambda x: jnp.asarray(x, dtype), tree)
 
 
-def _map_control(cfg):
-  """`jit` of the controller over a leading batch axis. On a CPU, qpax solves run through
-  `lax.map` in chunks of `CPU_QPAX_MAX_BATCH`: one large `vmap` of them can deadlock jaxlib's
-  CPU LAPACK kernels on a small thread pool."""
-  one = lambda d, r: C.control(d, r, cfg)
-  if jax.default_backend() == "cpu" and qplib.resolve_solver(cfg.qp_solver) == "qpax":
-    return jax.jit(lambda d, r: jax.lax.map(lambda a: one(*a), (d, r),
-                                            batch_size=CPU_QPAX_MAX_BATCH))
-  return jax.jit(jax.vmap(one))
+# `jit` of the controller over a leading batch axis. On a CPU, qpax solves run through `lax.map` in
+# chunks of `batch.CPU_QPAX_MAX_BATCH` (8): one large `vmap` of them can deadlock jaxlib's CPU
+# LAPACK kernels on a small thread pool (`wbc_jax.qp.resolve_solver`).
+_map_control = batch.batched_control
 
 
 def reference64(cfg, dyn, ref, piqp_subset=50):
@@ -77,7 +69,7 @@ def reference64(cfg, dyn, ref, piqp_subset=50):
     tau64, diag64 = _map_control(cfg64)(_cast(dyn, jnp.float64), _cast(ref, jnp.float64))
     tau64 = np.asarray(tau64)
     fallback64 = np.asarray(diag64.fallback)
-    build = jax.jit(lambda d, r: C.build_qp(d, r, cfg64)[0])
+    build = jax.jit(lambda d, r: controller.build_qp(d, r, cfg64)[0])
     piqp_err = []
     try:
       import piqp
@@ -85,7 +77,7 @@ def reference64(cfg, dyn, ref, piqp_subset=50):
         di = jax.tree.map(lambda a: jnp.asarray(a[i], jnp.float64), dyn)
         ri = jax.tree.map(lambda a: jnp.asarray(a[i], jnp.float64), ref)
         x = _piqp(build(di, ri))
-        t_p = np.asarray(C.torques_from_solution(di, cfg64, jnp.asarray(x)))
+        t_p = np.asarray(controller.torques_from_solution(di, cfg64, jnp.asarray(x)))
         if not bool(fallback64[i]):
           piqp_err.append(np.abs(t_p - tau64[i]).max() / max(np.abs(tau64[i]).max(), 1e-9))
     except ImportError:
@@ -121,7 +113,7 @@ def piqp_latency(cfg, dyn, ref, n=200):
   """Mean PIQP setup+solve time (s) on n sampled QPs (float64), as the paper runs it."""
   import piqp
   with jax.enable_x64(True):
-    build = jax.jit(lambda d, r: C.build_qp(d, r, cfg)[0])
+    build = jax.jit(lambda d, r: controller.build_qp(d, r, cfg)[0])
     problems = [jax.tree.map(np.asarray, build(jax.tree.map(lambda a: jnp.asarray(a[i]), dyn),
                                                 jax.tree.map(lambda a: jnp.asarray(a[i]), ref)))
                 for i in range(n)]
@@ -143,9 +135,9 @@ def throughput(cfg, dyn, ref, batch: int, repeats: int = 10):
   if batch == 1:
     d = jax.tree.map(lambda a: a[0], d)
     r = jax.tree.map(lambda a: a[0], r)
-    f = jax.jit(lambda d, r: C.control(d, r, cfg)[0])
+    f = jax.jit(lambda d, r: controller.control(d, r, cfg)[0])
   else:
-    f = jax.jit(jax.vmap(lambda d, r: C.control(d, r, cfg)[0]))
+    f = jax.jit(jax.vmap(lambda d, r: controller.control(d, r, cfg)[0]))
   t0 = time.perf_counter()
   jax.block_until_ready(f(d, r))
   compile_s = time.perf_counter() - t0
@@ -163,9 +155,9 @@ def main():
   ap.add_argument("--batches", default="1,1024,4096")
   ap.add_argument("--states", type=int, default=1000)
   ap.add_argument("--iterations", default=None,
-                  help="override the solver budget (a comma list runs each, on the same states)")
+                  help="override the solvers' iterations (a comma list runs each, same states)")
   ap.add_argument("--ref-iterations", type=int, default=None,
-                  help="budget of the float64 qpax reference (default: the same as the solvers')")
+                  help="iterations of the float64 qpax reference (default: the solvers')")
   ap.add_argument("--solver", default="qpax",
                   help="comma list of QP solvers to compare: qpax, dense, pallas")
   ap.add_argument("--contact-model", default=None, choices=("points", "wrench"),

@@ -108,6 +108,7 @@ def test_spec_and_shapes(name):
 # MJX vs plain MuJoCo ------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_mjx_float64_agrees_with_mujoco(mjx64):
   robot, fill = mjx64
   rng = np.random.default_rng(1)
@@ -124,6 +125,7 @@ def test_mjx_float64_agrees_with_mujoco(mjx64):
   assert worst <= 1e-8  # in practice round-off only
 
 
+@pytest.mark.slow
 def test_mjx_float32_agrees_with_mujoco(mjx32):
   robot, fill = mjx32
   qpos, qvel = _random_state(robot.mj_model, np.random.default_rng(2))
@@ -206,6 +208,7 @@ def test_mujoco_jacobians_and_jdot_match_finite_differences(name):
     _check_jdot_qdot(fill, m, qpos, qvel, eps=1e-6, tol=1e-6)
 
 
+@pytest.mark.slow
 def test_mjx_jacobians_and_jdot_match_finite_differences(mjx64):
   robot, fill = mjx64
   m = robot.mj_model
@@ -242,6 +245,7 @@ def _randomize(rng, model):
   )
 
 
+@pytest.mark.slow
 def test_randomized_models_are_used_under_vmap():
   """Two envs, nominal and randomized model, in one vmapped call: each matches plain MuJoCo on
   its own model, and the randomized one differs from the nominal one."""
@@ -304,6 +308,7 @@ def test_spec_rejects_models_without_a_single_free_joint():
   assert spec.n_contacts_per_foot == 2
 
 
+@pytest.mark.slow
 def test_mjx_forward_output_gives_the_same_pytree():
   """`from_mjx` also reads a full `mjx.forward` (collision and solver included) correctly."""
   robot = robots.load("bruce")

@@ -8,29 +8,42 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from train import env as env_lib
-from train import randomize as R
-from wbc_jax import controller as C
-from wbc_jax import walk as W
+from train import export as export_lib
+from train.envs import biped
+from train.envs import mbc as mbc_lib
+from train.envs import randomize
+from train.envs import rewards
+from train.envs import tick as tick_lib
+from wbc_jax import controller
+from wbc_jax import walking
 
 ROBOT = "bruce"  # the smallest model: fastest to compile on a CPU
 
 
 @pytest.fixture(scope="module")
 def env_beta1():
-  env = env_lib.BipedEnv(ROBOT, beta=1.0)
+  env = biped.BipedEnv(ROBOT, biped.EnvConfig(beta=1.0))
   reset = jax.jit(jax.vmap(env.reset))
   step = jax.jit(jax.vmap(env.step))
   return env, reset, step
 
 
 @pytest.fixture(scope="module")
+def mbc_beta1(env_beta1):
+  # The MBC baseline on the same env; its filter state lives in its own reset's info.
+  mbc = mbc_lib.MBC(env_beta1[0])
+  return mbc, jax.jit(jax.vmap(mbc.reset))
+
+
+@pytest.fixture(scope="module")
 def env_beta0():
   # No noise, nominal model, and a fixed 3 ms delay so the observation instant is known.
-  env = env_lib.BipedEnv(ROBOT, beta=0.0, randomization=R.Randomization(delay_ms=(3, 3)))
+  env = biped.BipedEnv(ROBOT, biped.EnvConfig(
+      beta=0.0, randomization=randomize.Randomization(delay_ms=(3, 3))))
   return env, jax.jit(env.reset), jax.jit(env.step)
 
 
+@pytest.mark.slow
 def test_batch_of_4_steps_finite(env_beta1):
   env, reset, step = env_beta1
   s = reset(jax.random.split(jax.random.PRNGKey(0), 4))
@@ -48,11 +61,12 @@ def test_batch_of_4_steps_finite(env_beta1):
   assert np.ptp(np.asarray(s.info["base_torque"]), axis=0).max() > 0
 
 
+@pytest.mark.slow
 def test_randomized_fields_within_table_ranges():
-  env = env_lib.BipedEnv(ROBOT, beta=1.0)
-  nom = R.nominal_params(env.mjx_model)
+  env = biped.BipedEnv(ROBOT, biped.EnvConfig(beta=1.0))
+  nom = randomize.nominal_params(env.mjx_model)
   keys = jax.random.split(jax.random.PRNGKey(1), 256)
-  p = jax.vmap(lambda k: R.sample_params(env.mjx_model, k, env.randomization))(keys)
+  p = jax.vmap(lambda k: randomize.sample_params(env.mjx_model, k, env.randomization))(keys)
 
   def ratio(a, b):
     b = np.asarray(b)
@@ -68,30 +82,31 @@ def test_randomized_fields_within_table_ranges():
   # Inertia scales with the mass of its body.
   np.testing.assert_allclose(np.asarray(p.body_inertia)[:, 1:, 0] / np.asarray(nom.body_inertia)[1:, 0],
                              ratio(p.body_mass, nom.body_mass), rtol=1e-5)
-  alpha, delay = jax.vmap(lambda k: R.sample_step(k, env.randomization))(keys)
+  alpha, delay = jax.vmap(lambda k: randomize.sample_step(k, env.randomization))(keys)
   assert float(alpha.min()) >= 0.8 and float(alpha.max()) <= 1.0 and float(alpha.std()) > 0.03
   assert set(np.unique(np.asarray(delay))) == {2, 3, 4}
   # Playground form: a batched model with in_axes on the randomized fields only.
-  batched, in_axes = R.domain_randomize(env.mjx_model, keys[:8], env.randomization)
+  batched, in_axes = randomize.domain_randomize(env.mjx_model, keys[:8], env.randomization)
   assert batched.body_mass.shape == (8,) + env.mjx_model.body_mass.shape
   assert in_axes.body_mass == 0 and in_axes.geom_size is None
 
 
 def test_beta_zero_is_nominal_and_noise_free():
-  env = env_lib.BipedEnv(ROBOT, beta=0.0)
-  p = R.sample_params(env.mjx_model, jax.random.PRNGKey(3), env.randomization)
-  for a, b in zip(p, R.nominal_params(env.mjx_model)):
+  env = biped.BipedEnv(ROBOT, biped.EnvConfig(beta=0.0))
+  p = randomize.sample_params(env.mjx_model, jax.random.PRNGKey(3), env.randomization)
+  for a, b in zip(p, randomize.nominal_params(env.mjx_model)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
   q, v = jnp.asarray(env.robot.home_qpos, jnp.float32), jnp.linspace(-1, 1, env.mj_model.nv)
-  qn, vn = R.noisy_state(jax.random.PRNGKey(4), q, v, env.randomization)
+  qn, vn = randomize.noisy_state(jax.random.PRNGKey(4), q, v, env.randomization)
   np.testing.assert_allclose(np.asarray(qn), np.asarray(q), atol=1e-7)
   np.testing.assert_allclose(np.asarray(vn), np.asarray(v), atol=1e-7)
-  alpha, _ = R.sample_step(jax.random.PRNGKey(5), env.randomization)
+  alpha, _ = randomize.sample_step(jax.random.PRNGKey(5), env.randomization)
   assert float(alpha) == 1.0
   with pytest.raises(ValueError, match="beta"):
-    R.Randomization(beta=-1.0)
+    randomize.Randomization(beta=-1.0)
 
 
+@pytest.mark.slow
 def test_delay_shifts_the_base_observation(env_beta0):
   env, reset, step = env_beta0
   s0 = reset(jax.random.PRNGKey(0))
@@ -110,15 +125,16 @@ def test_delay_shifts_the_base_observation(env_beta0):
                              qs[4], atol=1e-5)
 
 
+@pytest.mark.slow
 def test_oracle_torque_times_alpha_is_true_model_controller():
-  env = env_lib.BipedEnv(ROBOT, beta=1.0)
+  env = biped.BipedEnv(ROBOT, biped.EnvConfig(beta=1.0))
   s0 = jax.jit(env.reset)(jax.random.PRNGKey(7))
   s1 = jax.jit(env.step)(s0, jnp.zeros((env.action_size,)))
   model = env.true_model(s1.info["model_params"])
-  dyn = env._dynamics(model, s1.data, s1.data.qpos, s1.data.qvel)
+  dyn = env.dynamics(model, s1.data, s1.data.qpos, s1.data.qvel)
   _, refs = env.walker.plan(s0.info["planner"], dyn, s1.info["command"], s1.info["time"])
-  tau, _ = C.control(dyn, W.task_references(refs), env.walker.wbc_cfg,
-                     s1.info["model_params"].pair_friction[:, 0])
+  tau, _ = controller.control(dyn, walking.task_references(refs), env.walker.wbc_cfg,
+                              s1.info["model_params"].pair_friction[:, 0])
   lim = np.asarray(env.action_scale)
   expect = np.clip(np.asarray(tau) / float(s1.info["alpha"]), -lim, lim)
   np.testing.assert_allclose(np.asarray(s1.info["oracle_torque"]), expect, rtol=1e-4, atol=1e-3)
@@ -126,30 +142,32 @@ def test_oracle_torque_times_alpha_is_true_model_controller():
 
 
 def test_reward_terms_match_table_iii():
-  cfg = env_lib.RewardConfig()
+  cfg = rewards.RewardConfig()
   e_dcm, e_foot, e_rot = jnp.array([0.03, 0.04, 0.0]), jnp.ones((2, 3)) * 0.01, jnp.array([0.1, 0, 0])
   tau, tau_star, tau_prev = jnp.array([10.0, 0.0]), jnp.array([7.0, 4.0]), jnp.array([10.0, 2.0])
-  t = env_lib.reward_terms(cfg, e_dcm, e_foot, e_rot, tau, tau_star, tau_prev, 1.0)
+  t = rewards.reward_terms(cfg, e_dcm, e_foot, e_rot, tau, tau_star, tau_prev, 1.0)
   assert float(t["dcm"]) == pytest.approx(20 * np.exp(-10 * 0.05), rel=1e-6)
   assert float(t["foot"]) == pytest.approx(5 * np.exp(-10 * np.sqrt(6) * 0.01), rel=1e-6)
   assert float(t["torso_rot"]) == pytest.approx(1 * np.exp(-10 * 0.1), rel=1e-6)
   assert float(t["torque"]) == pytest.approx(5 * np.exp(-0.01 * 5.0), rel=1e-6)
   assert float(t["smooth"]) == pytest.approx(0.01 * np.exp(-0.01 * 2.0), rel=1e-6)
   assert float(t["termination"]) == -20.0
-  no_tau = env_lib.reward_terms(dataclasses.replace(cfg, use_torque_reward=False), e_dcm, e_foot,
+  no_tau = rewards.reward_terms(dataclasses.replace(cfg, use_torque_reward=False), e_dcm, e_foot,
                                 e_rot, tau, tau_star, tau_prev, 0.0)
   assert float(no_tau["torque"]) == 0.0 and float(no_tau["termination"]) == 0.0
 
 
 def test_termination_at_20cm_dcm_error():
-  cfg = env_lib.EnvConfig()
-  f = lambda e, z=1.0, ok=True: float(env_lib.termination(cfg, jnp.array([e, 0.0, 0.0]), z,
-                                                          jnp.array(ok), 0.5))
+  cfg = biped.EnvConfig()
+  assert cfg.dcm_termination == 0.2
+  f = lambda e, z=1.0, ok=True: float(rewards.termination(
+      cfg.dcm_termination, jnp.array([e, 0.0, 0.0]), z, jnp.array(ok), 0.5))
   assert f(0.19) == 0.0 and f(0.21) == 1.0
   assert f(0.0, z=0.4) == 1.0  # fell
   assert f(0.0, ok=False) == 1.0 and f(np.nan) == 1.0
 
 
+@pytest.mark.slow
 def test_nan_state_ends_episode_without_spreading(env_beta0):
   env, reset, step = env_beta0
   s0 = reset(jax.random.PRNGKey(0))
@@ -163,9 +181,9 @@ def test_nan_state_ends_episode_without_spreading(env_beta0):
   assert np.all(np.isfinite(np.asarray(s2.obs["state"])))
 
 
-def test_cpu_batches_stay_off_lapack():
+def test_cpu_batches_stay_off_lapack(random_qps):
   from wbc_jax import qp as qplib
-  qp = qplib.QP(*[jnp.asarray(a, jnp.float32) for a in _batch_qps(12)])
+  qp = qplib.QP(*[jnp.asarray(a, jnp.float32) for a in random_qps(42, 6, 72, 12, seed=3)])
   hlo = lambda solve, n: jax.jit(jax.vmap(solve)).lower(
       jax.tree.map(lambda a: a[:n], qp)).as_text()
   auto = lambda q: qplib.solve(q, 5).x  # the env's default
@@ -177,19 +195,12 @@ def test_cpu_batches_stay_off_lapack():
                              rtol=2e-3, atol=2e-3)
 
 
-def _batch_qps(n):
-  import sys, os
-  sys.path.insert(0, os.path.dirname(__file__))
-  from test_dense_ip import _batch
-  return _batch(42, 6, 72, n, seed=3)
-
-
+_QP_FIELDS = ("Q", "q", "A", "b", "G", "h")
 _TWO_SOLVES = """
-import sys, jax, jax.numpy as jnp
-sys.path.insert(0, {tests!r})
-from test_dense_ip import _batch
+import jax, jax.numpy as jnp, numpy as np
 from wbc_jax import qp as qplib
-qa, qb = [qplib.QP(*[jnp.asarray(a, jnp.float32) for a in _batch(42, 6, 72, 64, seed=s)])
+data = np.load({qps!r})  # the batches of 64 random QPs of seeds 1 and 2
+qa, qb = [qplib.QP(*[jnp.asarray(data[k + str(s)], jnp.float32) for k in {fields!r}])
           for s in (1, 2)]
 solve = lambda q: qplib.solve(q, 20).x  # "auto", as in the env
 both = jax.jit(jax.vmap(lambda a, b: (solve(a), solve(b))))  # independent, like base and oracle
@@ -199,15 +210,18 @@ print("ok")
 """
 
 
-def test_batched_base_and_oracle_solves_do_not_deadlock_on_the_cpu(tmp_path):
+@pytest.mark.slow
+def test_batched_base_and_oracle_solves_do_not_deadlock_on_the_cpu(tmp_path, random_qps):
   """Two independent batched qpax solves (the env's base and oracle QPs) at batch 64 deadlock
   jaxlib's CPU LAPACK thread pool on a 2-core machine; the "auto" solver, which the env uses, is
   LAPACK-free on a CPU. In a subprocess, so that a hang fails the test instead of the suite."""
-  import os
   import subprocess
   import sys
+  qps = tmp_path / "qps.npz"
+  np.savez(qps, **{k + str(s): a for s in (1, 2)
+                   for k, a in zip(_QP_FIELDS, random_qps(42, 6, 72, 64, seed=s))})
   script = tmp_path / "two_solves.py"
-  script.write_text(_TWO_SOLVES.format(tests=os.path.dirname(__file__)))
+  script.write_text(_TWO_SOLVES.format(qps=str(qps), fields=_QP_FIELDS))
   try:
     proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
                           timeout=240)
@@ -217,28 +231,30 @@ def test_batched_base_and_oracle_solves_do_not_deadlock_on_the_cpu(tmp_path):
 
 
 def test_qp_iterations_reach_both_controllers_and_bad_values_are_rejected():
-  env = env_lib.BipedEnv("bruce", qp_iterations=15)
+  env = biped.BipedEnv("bruce", biped.EnvConfig(qp_iterations=15))
   assert env.walker.wbc_cfg.iterations == 15
-  assert env_lib.BipedEnv("bruce").walker.wbc_cfg.iterations == 18
+  assert biped.BipedEnv("bruce").walker.wbc_cfg.iterations == 18
   with pytest.raises(ValueError, match="iterations must be >= 1, got 0"):
-    env_lib.BipedEnv("bruce", qp_iterations=0)
+    biped.BipedEnv("bruce", biped.EnvConfig(qp_iterations=0))
 
 
 def test_contact_model_reaches_both_controllers_and_bad_values_are_rejected():
-  env = env_lib.BipedEnv("bruce", contact_model="wrench")
+  env = biped.BipedEnv("bruce", biped.EnvConfig(contact_model="wrench"))
   assert env.walker.wbc_cfg.contact_model == "wrench"
-  assert env_lib.BipedEnv("bruce").walker.wbc_cfg.contact_model == "points"
+  assert biped.BipedEnv("bruce").walker.wbc_cfg.contact_model == "points"
   with pytest.raises(ValueError, match="contact_model must be one of"):
-    env_lib.BipedEnv("bruce", contact_model="patch")
+    biped.BipedEnv("bruce", biped.EnvConfig(contact_model="patch"))
 
 
-def test_mbc_sees_only_its_filtered_state_on_the_nominal_model(env_beta1, monkeypatch):
-  """MBC is a deployed controller: every planner and WBC call in `step_mbc` acts on dynamics of
+@pytest.mark.slow
+def test_mbc_sees_only_its_filtered_state_on_the_nominal_model(env_beta1, mbc_beta1, monkeypatch):
+  """MBC is a deployed controller: every planner and WBC call in `MBC.step` acts on dynamics of
   the filtered noisy state on the nominal model, never on the true state or the true model."""
-  env, reset, _ = env_beta1
+  env = env_beta1[0]
+  mbc, reset = mbc_beta1
   s = jax.tree.map(lambda x: x[0], reset(jax.random.split(jax.random.PRNGKey(1), 1)))
   made = {}  # id(Dynamics) -> (nominal model?, true qpos?)
-  dynamics = env._dynamics
+  dynamics = env.dynamics
 
   def recording_dynamics(model, data, qpos, qvel):
     dyn = dynamics(model, data, qpos, qvel)
@@ -246,15 +262,17 @@ def test_mbc_sees_only_its_filtered_state_on_the_nominal_model(env_beta1, monkey
     return dyn
 
   planned, controlled = [], []
-  plan, controller = W.WalkingController.plan, env._controller
-  monkeypatch.setattr(env, "_dynamics", recording_dynamics)
-  monkeypatch.setattr(W.WalkingController, "plan",
+  plan, tick_controller = walking.WalkingController.plan, tick_lib.Tick.controller
+  monkeypatch.setattr(env, "dynamics", recording_dynamics)
+  monkeypatch.setattr(walking.WalkingController, "plan",
                       lambda self, p, dyn, c, t: (planned.append(made[id(dyn)]),
                                                   plan(self, p, dyn, c, t))[1])
-  monkeypatch.setattr(env, "_controller",
-                      lambda dyn, refs, mu: (controlled.append((made[id(dyn)], mu is None)),
-                                             controller(dyn, refs, mu))[1])
-  jax.eval_shape(env._step_mbc, s, env.config.mbc_filter_time_constant)
+  # `Tick` is a frozen dataclass: its controller is patched on the class.
+  monkeypatch.setattr(tick_lib.Tick, "controller",
+                      lambda self, dyn, refs, mu=None: (
+                          controlled.append((made[id(dyn)], mu is None)),
+                          tick_controller(self, dyn, refs, mu))[1])
+  jax.eval_shape(mbc._step, s)
   # The substep (traced once by its fori_loop) plans and controls on the filtered state; the
   # end of the step plans on it again.
   assert planned == [(True, False), (True, False)]
@@ -263,10 +281,11 @@ def test_mbc_sees_only_its_filtered_state_on_the_nominal_model(env_beta1, monkey
   assert controlled == [((True, False), True), ((True, False), True), ((False, True), False)]
 
 
-def test_mbc_steps_are_finite_and_filter_the_noise(env_beta1):
-  env, reset, _ = env_beta1
+@pytest.mark.slow
+def test_mbc_steps_are_finite_and_filter_the_noise(mbc_beta1):
+  mbc, reset = mbc_beta1
   s = reset(jax.random.split(jax.random.PRNGKey(2), 2))
-  step = jax.jit(jax.vmap(env.step_mbc))
+  step = jax.jit(jax.vmap(lambda state: mbc.step(state, None)))
   for _ in range(2):
     s = step(s)
   for x in (s.obs["state"], s.reward, s.info["mbc_qpos"], s.info["mbc_fifo"]):
@@ -275,47 +294,55 @@ def test_mbc_steps_are_finite_and_filter_the_noise(env_beta1):
   # The filtered estimate tracks the true state but is not it (sensor noise, filter lag).
   gap = np.abs(np.asarray(s.info["mbc_qpos"]) - np.asarray(s.data.qpos))[:, 7:]
   assert 0 < gap.max() < 0.05
-  np.testing.assert_allclose(np.asarray(s.info["time"]), 2 * env_lib.CTRL_DT, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(s.info["time"]), 2 * biped.CTRL_DT, atol=1e-6)
 
 
 def test_mbc_filter_time_constant_comes_from_the_config_and_is_validated(monkeypatch):
-  env = env_lib.BipedEnv("kangaroo", mbc_filter_time_constant=0.02)
+  env = biped.BipedEnv("kangaroo", biped.EnvConfig(mbc_filter_time_constant=0.02))
+  mbc = mbc_lib.MBC(env)
   seen = []
-  monkeypatch.setattr(env, "_step_mbc", lambda s, tc: seen.append(tc) or s)
-  env.step_mbc("state")
+  # What a step filters with (`MBC._step` reads it for its low-pass coefficient).
+  monkeypatch.setattr(mbc, "_step", lambda s: seen.append(mbc.filter_time_constant) or s)
+  mbc.step("state")
   assert seen == [0.02]
-  assert env_lib.EnvConfig().mbc_filter_time_constant == 0.005
+  assert biped.EnvConfig().mbc_filter_time_constant == 0.005
   with pytest.raises(ValueError, match="mbc_filter_time_constant must be >= 0"):
-    env_lib.BipedEnv("kangaroo", mbc_filter_time_constant=-0.001)
+    biped.BipedEnv("kangaroo", biped.EnvConfig(mbc_filter_time_constant=-0.001))
+  with pytest.raises(ValueError, match="time constant must be >= 0"):
+    mbc_lib.MBC(env, -1.0)
   with pytest.raises(ValueError, match="episode_seconds must be > 0"):
-    env_lib.EnvConfig(episode_seconds=0.0)
+    biped.EnvConfig(episode_seconds=0.0)
 
 
 def test_wbc_overrides_reach_the_controller_and_the_export_settings():
   """`EnvConfig.wbc_overrides` replaces WBC gains for every controller of the env, is recorded in
   the export settings (JSON lists read back the same) and rejects names and values it cannot use."""
-  default = env_lib.BipedEnv("kangaroo")
-  env = env_lib.BipedEnv("kangaroo", wbc_overrides=[["k_xi", 2]])
+  default = biped.BipedEnv("kangaroo")
+  env = biped.BipedEnv("kangaroo", biped.EnvConfig(wbc_overrides=[["k_xi", 2]]))
   assert env.config.wbc_overrides == (("k_xi", 2.0),)
   assert env.walker.wbc_cfg.k_xi == 2.0 and default.walker.wbc_cfg.k_xi == 5.0
   assert env.walker.wbc_cfg.foot_omega == default.walker.wbc_cfg.foot_omega
-  settings = env_lib.policy_settings(env)
+  settings = export_lib.policy_settings(env)
   assert settings["wbc_overrides"] == [["k_xi", 2.0]]
-  assert "wbc_overrides" not in env_lib.policy_settings(default)  # old exports read the same
-  rebuilt = env_lib.BipedEnv("kangaroo", **env_lib.export_settings({"env": settings}))
+  assert "wbc_overrides" not in export_lib.policy_settings(default)  # old exports read the same
+  rebuilt = biped.BipedEnv("kangaroo",
+                           biped.EnvConfig(**export_lib.export_settings({"env": settings})))
   assert rebuilt.walker.wbc_cfg == env.walker.wbc_cfg
   assert rebuilt.config.wbc_overrides == env.config.wbc_overrides
-  assert env_lib.EnvConfig(wbc_overrides={"w_com": 3.0}).wbc_overrides == (("w_com", 3.0),)
-  for bad, match in [((("com_height", 1.0),), "not a tunable"), ((("k_xi", -1.0),), ">= 0"),
+  assert biped.EnvConfig(wbc_overrides={"w_com": 3.0}).wbc_overrides == (("w_com", 3.0),)
+  # A name outside the tunable fields: train.config.pairs now says "is not one of (<the
+  # tunable fields>)" where train/env.py said "is not a tunable WBC field".
+  for bad, match in [((("com_height", 1.0),), "'com_height' is not one of"),
+                     ((("k_xi", -1.0),), ">= 0"),
                      ((("k_xi", float("nan")),), ">= 0"), ((("k_xi", "x"),), ">= 0"),
                      ((("k_xi", 1.0), ("k_xi", 2.0)), "twice"), (("k_xi",), "pairs"),
                      ("k_xi=2", "pairs")]:
     with pytest.raises(ValueError, match=match):
-      env_lib.EnvConfig(wbc_overrides=bad)
-  assert env_lib.parse_wbc_overrides("k_xi=2, w_com=3") == (("k_xi", 2.0), ("w_com", 3.0))
-  assert env_lib.parse_wbc_overrides("") == ()
+      biped.EnvConfig(wbc_overrides=bad)
+  assert biped.parse_wbc_overrides("k_xi=2, w_com=3") == (("k_xi", 2.0), ("w_com", 3.0))
+  assert biped.parse_wbc_overrides("") == ()
   with pytest.raises(ValueError, match="name=value"):
-    env_lib.parse_wbc_overrides("k_xi")
+    biped.parse_wbc_overrides("k_xi")
   from train import evaluate
   assert evaluate.main(["--wbc", "foo=1"]) == 2
   assert evaluate.main(["--wbc", "k_xi=1", "--checkpoint", "nowhere"]) == 2

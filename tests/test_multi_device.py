@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from train import losses
+from train import parallel
 from train import ppo as ppo_lib
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -25,7 +26,7 @@ METRIC_ATOL = 1e-6
 # from the same seeds, and the per-leaf relative error of the whole TrainingState and metrics.
 _FIRST_UPDATE = textwrap.dedent("""
     import json, jax, numpy as np
-    from train import envs, ppo as ppo_lib
+    from train import config as config_lib, envs, parallel, ppo as ppo_lib
     assert jax.local_device_count() == 2, jax.devices()
     cfg = ppo_lib.make_config(
         "bor", num_envs=8, unroll_length=8, num_minibatches=2, episode_length=6,
@@ -34,7 +35,7 @@ _FIRST_UPDATE = textwrap.dedent("""
     env = envs.make("point_mass_oracle", residual=True)
     out = {}
     for n in (1, 2):
-      ppo = ppo_lib.make_ppo(env, cfg, ppo_lib.resolve_devices(n))
+      ppo = ppo_lib.make_ppo(env, cfg, parallel.resolve_devices(n))
       ts0 = ppo.init(jax.random.PRNGKey(0))
       ts, rs, metrics = ppo.training_step(ts0, ppo.reset(jax.random.PRNGKey(1)))
       out[n] = jax.device_get((ts, metrics))
@@ -51,8 +52,8 @@ _FIRST_UPDATE = textwrap.dedent("""
       errors[jax.tree_util.keystr(path)] = (float(np.max(np.abs(a - b))),
                                             float(np.max(np.abs(a))))
     try:
-      ppo_lib.make_ppo(env, ppo_lib.with_overrides(cfg, {"num_envs": 9, "num_minibatches": 1}),
-                       ppo_lib.resolve_devices(2))
+      ppo_lib.make_ppo(env, config_lib.override(cfg, {"num_envs": 9, "num_minibatches": 1}),
+                       parallel.resolve_devices(2))
       not_divisible = "no error"
     except ValueError as e:
       not_divisible = str(e)
@@ -78,6 +79,7 @@ def first_update():
   return json.loads(line[len("RESULT "):])
 
 
+@pytest.mark.slow
 def test_two_devices_give_the_first_update_of_one_device(first_update):
   errors = first_update["errors"]
   # Params, both Adam moments, the normalizer statistics, counters, rng and every metric.
@@ -99,6 +101,7 @@ def test_two_devices_give_the_first_update_of_one_device(first_update):
   assert first_update["shardings"] == ["P()", "P('envs',)"]
 
 
+@pytest.mark.slow
 def test_num_envs_not_divisible_by_devices_is_a_clear_error(first_update):
   msg = first_update["not_divisible"]
   assert "num_envs=9 must be divisible by the device count 2" in msg, msg
@@ -127,7 +130,7 @@ def test_shards_of_minibatches_concatenate_to_the_single_device_minibatches():
       {"state": rng.normal(size=(B, 5)), "privileged_state": rng.normal(size=(B, 7))}))
   key = jax.random.PRNGKey(7)
   single = ppo_lib.shuffle_minibatches(rollout, key, M)
-  shards = [ppo_lib.shard_of_minibatches(rollout, key, M, N, s) for s in range(N)]
+  shards = [parallel.shard_of_minibatches(rollout, key, M, N, s) for s in range(N)]
   # Transitions [M, T, B/M, ...] = concat over shards of [M, T, B/(MN), ...] on the env axis.
   for leaf, *parts in zip(jax.tree.leaves(single.transitions),
                           *[jax.tree.leaves(s.transitions) for s in shards]):

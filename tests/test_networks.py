@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from train import export as export_lib
 from train import networks as networks_lib
 
 
@@ -14,6 +15,7 @@ def _shapes(tree):
   return jax.tree.map(lambda x: tuple(x.shape), tree)
 
 
+@pytest.mark.slow
 def test_default_network_shapes_match_paper():
   """Actor: LSTM 256 -> LSTM 256 -> 512 ELU -> nu; critic: 512-256-256 -> 1. One forward pass."""
   cfg = networks_lib.NetworkConfig()
@@ -51,6 +53,7 @@ def test_default_network_shapes_match_paper():
   assert v.shape == (B,)
 
 
+@pytest.mark.slow
 def test_mean_scales_with_action_scale():
   cfg = networks_lib.NetworkConfig(policy="mlp", policy_hidden_sizes=(8,))
   obs_sizes = {"state": (3,), "privileged_state": (3,)}
@@ -100,6 +103,7 @@ def test_gaussian_log_prob_and_entropy_by_hand():
 
 
 @pytest.mark.parametrize("policy", ["lstm", "mlp"])
+@pytest.mark.slow
 def test_export_roundtrip_gives_identical_actions(tmp_path, policy):
   cfg = networks_lib.NetworkConfig(policy=policy, lstm_sizes=(8, 8), policy_hidden_sizes=(16,),
                                    value_hidden_sizes=(8,))
@@ -110,8 +114,8 @@ def test_export_roundtrip_gives_identical_actions(tmp_path, policy):
   params = jax.tree.map(lambda x: x * 3.0, params)
   obs_seq = 2.0 + 3.0 * jax.random.normal(jax.random.PRNGKey(3), (6, 5))
   stats = networks_lib.update_statistics(networks_lib.init_statistics(5), obs_seq)
-  networks_lib.export_policy(str(tmp_path), nets, params["policy"], stats)
-  exported = networks_lib.load_exported(str(tmp_path))
+  export_lib.export_policy(str(tmp_path), nets, params["policy"], stats)
+  exported = export_lib.load_exported(str(tmp_path))
   # The same jitted computation on the training-side params.
   reference = jax.jit(lambda c, o: nets.actor.apply(params["policy"], c,
                                                     networks_lib.normalize(stats, o)))
@@ -125,6 +129,7 @@ def test_export_roundtrip_gives_identical_actions(tmp_path, policy):
   assert exported.config["action_size"] == 3
 
 
+@pytest.mark.slow
 def test_log_std_parameter_is_projected_into_its_range_and_can_come_back():
   cfg = networks_lib.NetworkConfig(lstm_sizes=(4, 4), policy_hidden_sizes=(8,),
                                    value_hidden_sizes=(8,), init_log_std=-3.5, max_log_std=-3.0)

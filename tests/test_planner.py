@@ -380,6 +380,7 @@ def test_zero_command_steps_in_place():
   np.testing.assert_allclose(yaw, 0.0, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_command_clipping_is_reported():
   _, cfg = _robot_cfg("h1_2")
   vx, vy, wz = cfg.max_command
@@ -583,6 +584,7 @@ def test_stopping_steps_in_place():
   assert np.abs(r.dcm_dot[late, 0]).max() < 0.02
 
 
+@pytest.mark.slow
 def test_vmap_over_commands_equals_python_loop():
   robot, cfg = _robot_cfg("bruce")
   feet, yaws = mjx_dcm.standing_feet(robot)
@@ -626,6 +628,7 @@ def test_vmap_over_commands_equals_python_loop():
                                  err_msg=f"{name}, command {i}")
 
 
+@pytest.mark.slow
 def test_changing_commands_does_not_retrace():
   robot, cfg = _robot_cfg("bruce")
   feet, yaws = mjx_dcm.standing_feet(robot)
@@ -650,6 +653,7 @@ def test_changing_commands_does_not_retrace():
   assert step._cache_size() == 1
 
 
+@pytest.mark.slow
 def test_planner_runs_in_float64(x64):
   robot, cfg = _robot_cfg("h1_2")
   feet, yaws = mjx_dcm.standing_feet(robot)
@@ -733,6 +737,7 @@ def test_measured_state_on_the_plan_changes_nothing():
     np.testing.assert_allclose(np.asarray(b), a, atol=1e-5, err_msg=name)
 
 
+@pytest.mark.slow
 def test_step_adjustment_shifts_the_footsteps_by_the_projected_error():
   """In single support the swing target and the preview move by
   clip(K e exp(t_touchdown / b) / (1 - alpha)) in the stance foot's frame; none in double
@@ -813,6 +818,7 @@ def _line_foot_walk(cfg, seconds, push_time, push):
   return np.array(errors), jax.tree.map(lambda *a: np.stack(a), *refs), traces
 
 
+@pytest.mark.slow
 def test_step_adjustment_balances_a_line_foot():
   """Across a line foot a DCM error grows as exp(t / b) in single support; without steps it
   diverges, with step adjustment it is gone a few steps after a push. The swing foot retargets
@@ -852,6 +858,7 @@ def test_step_adjustment_balances_a_line_foot():
   assert np.abs(e[i - 1]) > 0.02 and np.abs(e[i]) < 0.1 * np.abs(e[i - 1])
 
 
+@pytest.mark.slow
 def test_step_adjustment_under_vmap_equals_loop():
   _, cfg = _robot_cfg("bruce")
   cmds = _constant([0.1, 0.0, 0.2], CHUNK * DT)

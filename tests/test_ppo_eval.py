@@ -1,13 +1,17 @@
-"""Brax-style periodic evaluation in `train.ppo`, and fresh episode noise under auto-reset."""
+"""Brax-style periodic evaluation in `train.trainer`, and fresh episode noise under auto-reset."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from train import envs
+from train import evaluator
 from train import networks as networks_lib
 from train import ppo as ppo_lib
+from train import trainer
 from train import wrappers
+from train.envs import point_mass
 from train.wrappers import State
 
 TINY = {"network.lstm_sizes": (16, 16), "network.policy_hidden_sizes": (32,),
@@ -16,24 +20,27 @@ TINY = {"network.lstm_sizes": (16, 16), "network.policy_hidden_sizes": (32,),
 
 def test_eval_steps_are_evenly_spaced_and_end_at_the_end():
   cfg = ppo_lib.make_config("bor", num_timesteps=3000, num_evals=4)
-  assert ppo_lib.eval_steps(cfg) == [0, 1000, 2000, 3000]
-  assert ppo_lib.eval_steps(ppo_lib.make_config("bor", num_timesteps=10, num_evals=1)) == [10]
-  assert ppo_lib.eval_steps(ppo_lib.make_config("bor", num_evals=0)) == []
+  assert trainer.eval_steps(cfg) == [0, 1000, 2000, 3000]
+  assert trainer.eval_steps(ppo_lib.make_config("bor", num_timesteps=10, num_evals=1)) == [10]
+  assert trainer.eval_steps(ppo_lib.make_config("bor", num_evals=0)) == []
 
 
+@pytest.mark.slow
 def test_evaluator_matches_a_hand_rolled_loop():
   """Success, return and the alive-weighted metric means against a plain Python loop."""
   # A weak base drifts past max_position for some starts: mixes successes and terminations.
-  env = envs.make("point_mass_oracle", residual=True, max_position=1.2, base_gain=0.0, bias=1.5)
+  env = envs.make("point_mass_oracle",
+                  point_mass.PointMassConfig(max_position=1.2, base_gain=0.0, bias=1.5),
+                  residual=True)
   cfg = ppo_lib.make_config("bor", num_envs=4, num_minibatches=2, eval_episodes=8,
                             eval_length=15, episode_length=50, **TINY)
   ppo = ppo_lib.make_ppo(env, cfg)
   ts = ppo.init(jax.random.PRNGKey(0))
   key = jax.random.PRNGKey(7)
-  out = jax.device_get(ppo_lib.make_evaluator(env, ppo.networks, cfg)(
-      ts.params["policy"], ts.normalizer, key))
+  out = jax.device_get(evaluator.training_metrics(trainer.make_training_evaluator(
+      env, ppo.networks, cfg)((ts.params["policy"], ts.normalizer), key)))
 
-  policy = jax.jit(ppo_lib.make_policy(ppo, ts))
+  policy = jax.jit(trainer.make_policy(ppo, ts))
   state = jax.vmap(env.reset)(jax.random.split(key, 8))
   carry = networks_lib.init_carry(cfg.network, (8,))
   alive, ret, err, n_alive = np.ones(8), np.zeros(8), 0.0, 0.0
@@ -51,17 +58,21 @@ def test_evaluator_matches_a_hand_rolled_loop():
   np.testing.assert_allclose(out["eval/position_error"], err / n_alive, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_train_reports_evaluations_with_their_step():
   env = envs.make("point_mass_oracle", residual=True)
   cfg = ppo_lib.make_config("bor", num_envs=4, unroll_length=8, num_minibatches=2,
                             episode_length=20, num_timesteps=4 * 8 * 4, num_evals=3,
                             eval_episodes=4, eval_length=10, **TINY)
-  result = ppo_lib.train(env, cfg)
+  result = trainer.train(env, cfg)
   evals = [(m["eval/env_steps"], m["eval/success"]) for m in result.metrics if "eval/success" in m]
   assert [s for s, _ in evals] == [0, 64, 128]
   assert all(0.0 <= s <= 1.0 for _, s in evals)
-  # Training throughput excludes evaluation time, and every update reports it.
-  assert all(m["steps_per_second"] > 0 for m in result.metrics)
+  # Training throughput excludes evaluation time, and every update reports it. (An evaluation
+  # that finishes after its step's update was logged is a row of its own, with no "update".)
+  updates = [m for m in result.metrics if "update" in m]
+  assert [m["update"] for m in updates] == [1, 2, 3, 4]
+  assert all(m["steps_per_second"] > 0 for m in updates)
 
 
 class _NoisyCounter:
@@ -97,6 +108,7 @@ def test_auto_reset_continues_the_env_key_so_episodes_differ():
   assert not np.allclose(episodes[1], episodes[2])
 
 
+@pytest.mark.slow
 def test_training_step_compiles_once():
   """The first update must see the same (committed) argument shardings as the later ones; an
   uncommitted initial state used to cost a second full compile (49 s on an H200)."""
@@ -107,6 +119,13 @@ def test_training_step_compiles_once():
   # A restored state arrives committed to a device while the fresh env state may not be: the mix
   # is what made the second update recompile.
   restored = jax.device_put(jax.device_get(ppo.init(jax.random.PRNGKey(0))), jax.devices()[0])
-  result = ppo_lib.train(env, cfg, initial_state=restored, ppo=ppo)
+  result = trainer.train(env, cfg, initial_state=restored, ppo=ppo)
   assert len(result.metrics) == 3
-  assert result.ppo.training_step._cache_size() == 1
+  # `trainer.train` compiles both halves ahead of time (`.lower().compile()`), outside the jit
+  # caches, so the same start is replayed through the jitted halves: the restored state as
+  # `train` places it, then the states the updates return, hit one compiled program each.
+  ts, rs = ppo.place(restored), ppo.reset(jax.random.PRNGKey(1))
+  for _ in range(3):
+    ts, rs, _ = ppo.training_step(ts, rs)
+  assert ppo.rollout_step._cache_size() == 1
+  assert ppo.update_step._cache_size() == 1

@@ -8,9 +8,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from train import config as config_lib
 from train import losses
 from train import networks as networks_lib
 from train import ppo as ppo_lib
+from train.envs import point_mass
 
 
 def _gae_reference(truncation, termination, rewards, values, bootstrap, lam, gamma):
@@ -124,6 +126,7 @@ def _tiny_rollout(T=4, B=2, obs_size=3, priv_size=5, nu=2, seed=0):
   return tr, boot
 
 
+@pytest.mark.slow
 def test_compute_loss_combines_terms_per_eq9():
   """compute_loss = w_rl (L_clip + c_v L_V - c_e H) + w_sup L_sup, each term recomputed here."""
   net_cfg = networks_lib.NetworkConfig(lstm_sizes=(4, 4), policy_hidden_sizes=(8,),
@@ -180,17 +183,18 @@ def test_method_presets_and_overrides():
   assert il.residual and il.w_rl == 0.0 and il.w_sup == 10.0
   cfg = ppo_lib.make_config("bor", **{"w_sup": "2.5", "network.lstm_sizes": "32,16",
                                       "normalize_observations": "false", "num_envs": "64",
-                                      "env_kwargs.beta": "0.5"})
+                                      "env.beta": "0.5"})
   assert cfg.w_sup == 2.5 and cfg.network.lstm_sizes == (32, 16)
   assert cfg.normalize_observations is False and cfg.num_envs == 64
-  assert cfg.env_kwargs == {"beta": 0.5}
+  assert cfg.env == point_mass.PointMassConfig(beta=0.5)
   assert ppo_lib.config_from_dict(ppo_lib.config_to_dict(cfg)) == cfg
-  with pytest.raises(KeyError):
+  with pytest.raises(config_lib.ConfigError):
     ppo_lib.make_config("bor", not_a_field=1)
-  with pytest.raises(KeyError):
+  with pytest.raises(config_lib.ConfigError):
     ppo_lib.make_config("dagger")
 
 
+@pytest.mark.slow
 def test_fixed_targets_match_in_loss_targets_at_the_same_critic_and_stay_fixed():
   """`with_targets` computes GAE once; at the critic it used, the loss equals the in-loss (Brax)
   form, and with another critic the stored targets, not the new critic's, enter the loss."""

@@ -89,6 +89,7 @@ def _tiny_ppo(**overrides):
   return ppo_lib.make_ppo(ClockEnv(), cfg), cfg
 
 
+@pytest.mark.slow
 def test_carry_resets_exactly_at_episode_starts_and_stored_carries_align():
   ppo, cfg = _tiny_ppo()
   ts = ppo.init(jax.random.PRNGKey(0))
@@ -140,6 +141,7 @@ def test_carry_resets_exactly_at_episode_starts_and_stored_carries_align():
   assert float(jnp.max(jnp.abs(logp - r2.transitions.behavior_log_prob))) > 1e-3
 
 
+@pytest.mark.slow
 def test_minibatches_shuffle_envs_not_time():
   """Each minibatch holds whole T-step sequences of distinct envs, with their own carries."""
   ppo, cfg = _tiny_ppo(num_envs=8, num_minibatches=4)
@@ -170,6 +172,7 @@ def test_minibatches_shuffle_envs_not_time():
   assert len(seen) == 3  # different keys, different env orders
 
 
+@pytest.mark.slow
 def test_first_gradient_step_sees_ratio_one():
   """End to end: with one epoch of one minibatch the loss replays the exact behaviour policy
   (same params, same normalizer, same carries), so the PPO ratio is 1 everywhere."""

@@ -12,9 +12,13 @@ import numpy as np
 import pytest
 
 from train import checkpoint
+from train import config as config_lib
 from train import envs
+from train import export as export_lib
 from train import networks as networks_lib
 from train import ppo as ppo_lib
+from train import trainer
+from train.envs import point_mass
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = {"network.lstm_sizes": (16, 16), "network.policy_hidden_sizes": (32,),
@@ -24,7 +28,7 @@ TINY = {"network.lstm_sizes": (16, 16), "network.policy_hidden_sizes": (32,),
 def _oracle_error(result, env, num_envs=32, steps=20):
   """Mean |policy mean - (tau* - tau_b)| along trajectories driven by the oracle itself, so both
   policies are scored on the same states and histories."""
-  policy = jax.jit(ppo_lib.make_policy(result.ppo, result.training_state))
+  policy = jax.jit(trainer.make_policy(result.ppo, result.training_state))
   reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
   state = reset(jax.random.split(jax.random.PRNGKey(123), num_envs))
   carry = networks_lib.init_carry(result.ppo.networks.config, (num_envs,))
@@ -37,6 +41,7 @@ def _oracle_error(result, env, num_envs=32, steps=20):
   return float(jnp.mean(jnp.stack(errors)))
 
 
+@pytest.mark.slow
 def test_supervision_reaches_oracle_far_faster_than_rl_alone():
   env = envs.make("point_mass_oracle", residual=True)
   common = dict(num_envs=16, unroll_length=8, num_minibatches=2, num_updates_per_batch=4,
@@ -44,10 +49,10 @@ def test_supervision_reaches_oracle_far_faster_than_rl_alone():
   errors = {}
   for method in ("bor", "resrl"):
     cfg = ppo_lib.make_config(method, **common)
-    result = ppo_lib.train(env, cfg)
+    result = trainer.train(env, cfg)
     errors[method] = _oracle_error(result, env)
     if method == "bor":
-      untrained = ppo_lib.TrainResult(result.ppo.init(jax.random.PRNGKey(0)), result.ppo, [])
+      untrained = trainer.TrainResult(result.ppo.init(jax.random.PRNGKey(0)), result.ppo, [])
       errors["untrained"] = _oracle_error(untrained, env)
   print(errors)
   # Untrained, the residual is ~0, so the error is |tau* - tau_b| itself.
@@ -62,10 +67,11 @@ def _tiny_cfg(**kw):
                              episode_length=20, num_timesteps=4 * 8 * 3, **{**TINY, **kw})
 
 
+@pytest.mark.slow
 def test_checkpoint_roundtrip_and_export_give_identical_actions(tmp_path):
   cfg = _tiny_cfg()
   env = envs.make("point_mass_oracle", residual=cfg.residual)
-  result = ppo_lib.train(env, cfg)
+  result = trainer.train(env, cfg)
   ts, ppo = result.training_state, result.ppo
   step = checkpoint.save(str(tmp_path), ts, ppo_lib.config_to_dict(cfg))
   assert step == int(ts.env_steps) == 96
@@ -76,11 +82,11 @@ def test_checkpoint_roundtrip_and_export_give_identical_actions(tmp_path):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
   export_dir = str(tmp_path / "export")
-  networks_lib.export_policy(export_dir, ppo.networks, ts.params["policy"],
-                             ts.normalizer["state"], cfg.normalize_observations)
-  exported = networks_lib.load_exported(export_dir)
-  pol_a = jax.jit(ppo_lib.make_policy(ppo, ts))
-  pol_b = jax.jit(ppo_lib.make_policy(ppo, restored))
+  export_lib.export_policy(export_dir, ppo.networks, ts.params["policy"],
+                           ts.normalizer["state"], cfg.normalize_observations)
+  exported = export_lib.load_exported(export_dir)
+  pol_a = jax.jit(trainer.make_policy(ppo, ts))
+  pol_b = jax.jit(trainer.make_policy(ppo, restored))
   state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(5), 3))
   step_env = jax.jit(jax.vmap(env.step))
   ca = cb = networks_lib.init_carry(cfg.network, (3,))
@@ -125,13 +131,16 @@ def _metrics(out):
     return [json.loads(line) for line in f]
 
 
+@pytest.mark.slow
 def test_cli_tiny_run_then_resume(tmp_path):
   out = tmp_path / "run"
   stdout = _run_cli(out, 4 * 8 * 7, "--method", "bor", "--beta", "0.5")
   assert "steps/s" in stdout and "return" in stdout and "success" in stdout
   cfg = json.load(open(out / "config.json"))
   assert cfg["method"] == "bor" and cfg["w_sup"] == 10.0 and cfg["num_envs"] == 4
-  assert cfg["env_kwargs"] == {"beta": 0.5} and cfg["network"]["lstm_sizes"] == [16, 16]
+  # --beta sets the env config's beta, and nothing else of it.
+  assert cfg["env"] == config_lib.to_dict(point_mass.PointMassConfig(beta=0.5))
+  assert cfg["network"]["lstm_sizes"] == [16, 16]
   m = _metrics(out)
   assert [r["env_steps"] for r in m] == [32 * i for i in range(1, 8)]
   assert all(np.isfinite(r["loss/total"]) for r in m)
@@ -139,9 +148,9 @@ def test_cli_tiny_run_then_resume(tmp_path):
   # Every 3 updates, plus the end.
   assert sorted(int(s) for s in os.listdir(out / "checkpoints")) == [96, 192, 224]
   assert sorted(int(s) for s in os.listdir(out / "exports")) == [96, 192, 224]
-  assert networks_lib.load_exported(str(out / "exports" / "96")).config["env_steps"] == 96
+  assert export_lib.load_exported(str(out / "exports" / "96")).config["env_steps"] == 96
   assert any(f.startswith("events") for f in os.listdir(out / "tb"))
-  exported = networks_lib.load_exported(str(out / "export"))
+  exported = export_lib.load_exported(str(out / "export"))
   assert exported.config["robot"] == "point_mass_oracle" and exported.config["env_steps"] == 224
   assert exported.config["env"] == {}  # no model-based controller in this env to record
   _, action = exported.policy_fn(exported.init_carry(), jnp.zeros(6))
@@ -155,4 +164,4 @@ def test_cli_tiny_run_then_resume(tmp_path):
   assert [r["update"] for r in m] == list(range(1, 11))
   assert json.load(open(out / "config.json"))["num_timesteps"] == 320
   assert 320 in [int(s) for s in os.listdir(out / "checkpoints")]
-  assert networks_lib.load_exported(str(out / "export")).config["env_steps"] == 320
+  assert export_lib.load_exported(str(out / "export")).config["env_steps"] == 320

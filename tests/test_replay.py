@@ -10,16 +10,24 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from train import env as env_lib
+from train import export as export_lib
 from train import networks as networks_lib
 from train import replay as RP
+from train.envs import biped
+from wbc_jax import walking
 
 ROBOT = "kangaroo"  # walks with the base controller (bruce falls after ~2 s)
 
 
+def _replay(policy, beta, seconds):
+  """`Replay` of `policy` ("base", "oracle" or an export) in its env at (beta, seconds)."""
+  pol = RP.load_policy(policy)
+  return RP.Replay(ROBOT, pol, RP.policy_env_config(pol, beta, seconds))
+
+
 @pytest.fixture(scope="module")
 def base_replay():
-  return RP.Replay(ROBOT, RP.load_policy("base"), beta=1.0, seconds=1.0)
+  return _replay("base", beta=1.0, seconds=1.0)
 
 
 def _export(directory, env, output_bias=0.0, obs_size=None):
@@ -33,30 +41,32 @@ def _export(directory, env, output_bias=0.0, obs_size=None):
   out["kernel"] = jnp.zeros_like(out["kernel"])
   out["bias"] = jnp.full_like(out["bias"], output_bias)
   stats = networks_lib.init_statistics(obs["state"][0])
-  networks_lib.export_policy(str(directory), nets, params, stats,
+  export_lib.export_policy(str(directory), nets, params, stats,
                              extra_config={"robot": ROBOT, "method": "bor", "residual": True})
   return str(directory)
 
 
+@pytest.mark.slow
 def test_oracle_without_randomization_walks_1s():
-  rep = RP.Replay(ROBOT, RP.load_policy("oracle"), beta=0.0, seconds=1.0)
+  rep = _replay("oracle", beta=0.0, seconds=1.0)
   rows, ep = rep.run(jax.random.PRNGKey(0))
   assert not ep.done and ep.steps == 200
-  out = RP.W.summarize(RP.to_log(rows), ep.done, ep.steps * rep.env.dt, 1.0)
+  out = walking.summarize(RP.to_log(rows), ep.done, ep.steps * rep.env.dt, 1.0)
   assert out["dcm_error_cm_max"] < 3.0 and out["dcm_error_cm_mean"] < 1.0
   assert out["foot_error_cm_mean"] < 0.5 and out["qp_fallbacks"] == 0
   # β = 0: nominal model (to float32, as on MJX), α = 1, no noise.
   np.testing.assert_allclose(ep.model.body_mass, rep.nominal.body_mass, rtol=1e-7)
   first = rep.reset(jax.random.PRNGKey(0)).obs
-  home = np.asarray(rep.env._home)[list(rep.env.walker.wbc_cfg.actuated_qpos)]
+  home = np.asarray(rep.env.home_qpos)[list(rep.env.walker.wbc_cfg.actuated_qpos)]
   np.testing.assert_array_equal(first[:rep.env.action_size], home)
   assert float(ep.info["alpha"]) == 1.0
 
 
+@pytest.mark.slow
 def test_first_observation_matches_mjx_env(base_replay):
   """Same key -> same model draw, command, noise and base torque as `BipedEnv.reset`."""
   key = jax.random.split(jax.random.PRNGKey(3), 10)[2]
-  env = env_lib.BipedEnv(ROBOT, residual=True, beta=1.0)
+  env = biped.BipedEnv(ROBOT, biped.EnvConfig(beta=1.0), residual=True)
   state = jax.jit(env.reset)(key)
   ep = base_replay.reset(key)
   mjx_obs = np.asarray(state.obs["state"])
@@ -79,6 +89,7 @@ def test_first_observation_matches_mjx_env(base_replay):
   np.testing.assert_array_equal(np.asarray(ep.info["rng"]), np.asarray(info["rng"]))
 
 
+@pytest.mark.slow
 def test_zero_residual_export_equals_base_and_residual_reaches_motors(base_replay, tmp_path):
   env = base_replay.env
   key = jax.random.PRNGKey(5)
@@ -154,31 +165,36 @@ def test_video_without_a_writer_is_a_clear_error(capsys, monkeypatch):
 
 def test_exports_carry_the_base_controller_they_were_trained_on(tmp_path, capsys):
   """Evaluation and replay rebuild the env with the export's contact model and QP budget."""
-  env = env_lib.BipedEnv(ROBOT, residual=True, contact_model="wrench", qp_iterations=15)
-  recorded = env_lib.policy_settings(env)
+  env = biped.BipedEnv(ROBOT, biped.EnvConfig(contact_model="wrench", qp_iterations=15),
+                       residual=True)
+  recorded = export_lib.policy_settings(env)
   assert recorded == {"contact_model": "wrench", "qp_iterations": 15}
   # The default budget (14) differs from the recorded one, so the round trip below is not vacuous.
-  assert env_lib.policy_settings(env_lib.BipedEnv(ROBOT)) == {"contact_model": "wrench",
-                                                               "qp_iterations": 14}
-  assert env_lib.policy_settings(env_lib.BipedEnv(ROBOT, contact_model="points")) == {
-      "contact_model": "points", "qp_iterations": 20}
+  assert export_lib.policy_settings(biped.BipedEnv(ROBOT)) == {"contact_model": "wrench",
+                                                                "qp_iterations": 14}
+  assert export_lib.policy_settings(biped.BipedEnv(ROBOT, biped.EnvConfig(
+      contact_model="points"))) == {"contact_model": "points", "qp_iterations": 20}
+  # `policy_env_config(policy, beta, seconds)`: the plain EnvConfig of (beta, seconds) with the
+  # export's recorded settings (what `policy_env_options` returned) on top.
+  options = lambda policy: RP.policy_env_config(policy, 1.0, 5.0)
+  plain = lambda **fields: biped.EnvConfig(beta=1.0, episode_seconds=5.0, **fields)
   d = _export(tmp_path / "new", env)
   with open(os.path.join(d, "config.json")) as f:
     cfg = json.load(f)
   cfg["env"] = recorded
   with open(os.path.join(d, "config.json"), "w") as f:
     json.dump(cfg, f)
-  assert RP.policy_env_options(RP.load_policy(d)) == recorded
-  assert RP.policy_env_options(RP.load_policy("base")) == {}
+  assert options(RP.load_policy(d)) == plain(**recorded)
+  assert options(RP.load_policy("base")) == plain()
   # An export from before the settings were recorded ran with 3D point forces and 20 iterations.
   legacy = RP.load_policy(_export(tmp_path / "legacy", env))
-  assert RP.policy_env_options(legacy) == {"contact_model": "points", "qp_iterations": 20}
+  assert options(legacy) == plain(contact_model="points", qp_iterations=20)
   # Malformed settings are a clear error, in replay and in evaluation.
   cfg["env"] = {"contact_model": "wrench", "solver": "x"}
   with open(os.path.join(d, "config.json"), "w") as f:
     json.dump(cfg, f)
   with pytest.raises(RP.ReplayError, match="env settings"):
-    RP.policy_env_options(RP.load_policy(d))
+    options(RP.load_policy(d))
   from train import evaluate as EV
   assert EV.main(["--checkpoint", d, "--episodes", "1"]) == 2
   assert "env settings" in capsys.readouterr().err

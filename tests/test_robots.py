@@ -78,6 +78,7 @@ def test_home_feet_flat_on_floor(name):
 
 
 @pytest.mark.parametrize("name", NAMES)
+@pytest.mark.slow
 def test_mjx_100_steps_finite(name):
   r = robots.load(name)
   mx = mjx.put_model(r.mj_model)

@@ -4,6 +4,8 @@ import pytest
 
 from wbc_jax import walk
 
+pytestmark = pytest.mark.slow  # 2.5 s walks, 10-25 s each on a 2-core CPU
+
 
 @pytest.mark.parametrize("name", ["kangaroo", "h1_2", "bruce"])
 def test_walks_forward_without_falling(name):

@@ -1,28 +1,41 @@
-"""benchmarks/wbc.py's batched controller: on a CPU, qpax solves go through `lax.map` chunks."""
+"""The batched controller of benchmarks/wbc.py (`wbc_jax.batch.batched_control`): on a CPU, qpax
+solves go through `lax.map` chunks."""
 
 import dataclasses
-import os
 import re
-import sys
 
 import jax
 import numpy as np
+import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
-import wbc as bench  # noqa: E402  pylint: disable=g-import-not-at-top
+from wbc_jax import batch
+from wbc_jax import controller
 
-CPU_QPAX_MAX_BATCH = bench.CPU_QPAX_MAX_BATCH
+pytestmark = pytest.mark.slow  # one test, ~30 s of compiles
+
+CPU_QPAX_MAX_BATCH = batch.CPU_QPAX_MAX_BATCH
 
 
-def test_cpu_qpax_chunks_agree_with_dense():
+def _perturbed_states(standing, name, n):
+  """n perturbed standing states of `name` with a CoM push, stacked (numpy, leading axis n)."""
+  cases = []
+  for seed in range(n):
+    _, dyn, ref = standing(name, perturb=0.02, seed=seed)
+    cases.append((dyn, ref._replace(dcm=ref.dcm + np.array([0.02, -0.01, 0.0]))))
+  stack = lambda xs: jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]), *xs)
+  return stack([c[0] for c in cases]), stack([c[1] for c in cases])
+
+
+def test_cpu_qpax_chunks_agree_with_dense(standing, cast):
   # 11 states: one full chunk of 8 and a remainder of 3.
-  _, cfg, dyn, ref = bench.sample_states("bruce", CPU_QPAX_MAX_BATCH + 3, seconds=1.0)
+  r, _, _ = standing("bruce")
+  cfg = controller.WBCConfig.for_robot(r)
+  dyn, ref = _perturbed_states(standing, "bruce", CPU_QPAX_MAX_BATCH + 3)
   out = {}
   for solver in ("qpax", "dense"):
     c = dataclasses.replace(cfg, qp_solver=solver)
-    f = bench._map_control(c)  # pylint: disable=protected-access
-    hlo = f.lower(bench._cast(dyn, np.float32), bench._cast(ref, np.float32)).as_text()
+    f = batch.batched_control(c)
+    hlo = f.lower(cast(dyn, np.float32), cast(ref, np.float32)).as_text()
     lapack = [l for l in hlo.splitlines() if "lapack_" in l]
     if solver == "qpax":
       # qpax factorizes with LAPACK; every batched call is a chunk of at most 8, never all 11.
@@ -30,7 +43,7 @@ def test_cpu_qpax_chunks_agree_with_dense():
       assert lapack and batches and max(batches) <= CPU_QPAX_MAX_BATCH, batches
     else:
       assert not lapack
-    tau, diag = f(bench._cast(dyn, np.float32), bench._cast(ref, np.float32))
+    tau, diag = f(cast(dyn, np.float32), cast(ref, np.float32))
     tau = np.asarray(tau)
     assert tau.shape == (CPU_QPAX_MAX_BATCH + 3, len(cfg.torque_limits))
     assert np.isfinite(tau).all() and not np.asarray(diag.fallback).any()

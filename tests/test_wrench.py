@@ -9,11 +9,9 @@ import pytest
 from scipy.optimize import linprog
 
 import robots
-from wbc_jax import controller as C
+from wbc_jax import controller
 from wbc_jax import qp as qplib
 from wbc_jax import walk
-
-from test_wbc import _cast, _standing  # noqa: I100  pylint: disable=g-bad-import-order
 
 X, Y, MU = 0.1, 0.05, 0.7
 CORNERS = np.array([[X, Y, 0], [X, -Y, 0], [-X, Y, 0], [-X, -Y, 0]])
@@ -75,18 +73,19 @@ def test_normal_rows_and_swing():
 
 
 @pytest.fixture(scope="module")
-def h1_wrench():
-  r, dyn, ref = _standing("h1_2")
-  return r, dyn, ref, C.WBCConfig.for_robot(r, contact_model="wrench")
+def h1_wrench(standing):
+  r, dyn, ref = standing("h1_2")
+  return r, dyn, ref, controller.WBCConfig.for_robot(r, contact_model="wrench")
 
 
-def test_wrench_qp_is_30_variables_and_stands_analytically(h1_wrench):
+@pytest.mark.slow
+def test_wrench_qp_is_30_variables_and_stands_analytically(h1_wrench, cast):
   r, dyn, ref, cfg = h1_wrench
-  problem, _ = jax.jit(C.build_qp, static_argnums=2)(_cast(dyn, jnp.float32),
-                                                     _cast(ref, jnp.float32), cfg)
+  problem, _ = jax.jit(controller.build_qp, static_argnums=2)(cast(dyn, jnp.float32),
+                                                              cast(ref, jnp.float32), cfg)
   assert problem.Q.shape == (r.nv + 12, r.nv + 12) and problem.G.shape == (36 + 2 * r.nu, r.nv + 12)
-  tau, diag = jax.jit(C.control, static_argnums=2)(_cast(dyn, jnp.float32),
-                                                   _cast(ref, jnp.float32), cfg)
+  tau, diag = jax.jit(controller.control, static_argnums=2)(cast(dyn, jnp.float32),
+                                                            cast(ref, jnp.float32), cfg)
   weight = r.total_mass * 9.81
   f = np.asarray(diag.contact_forces)  # least-norm corner forces of the wrenches
   assert not bool(diag.fallback)
@@ -98,26 +97,28 @@ def test_wrench_qp_is_30_variables_and_stands_analytically(h1_wrench):
   mirror = np.array([-1 if l.mirror_range else 1 for l in robots.h1_2.PARAMS.legs])
   np.testing.assert_allclose(tau[:n], mirror * tau[n:], atol=1e-3 * np.abs(tau).max())
   # The same physics as the point model: the torques agree to a few percent of the largest.
-  tau_pts, _ = jax.jit(C.control, static_argnums=2)(
-      _cast(dyn, jnp.float32), _cast(ref, jnp.float32),
-      C.WBCConfig.for_robot(r, contact_model="points"))
+  tau_pts, _ = jax.jit(controller.control, static_argnums=2)(
+      cast(dyn, jnp.float32), cast(ref, jnp.float32),
+      controller.WBCConfig.for_robot(r, contact_model="points"))
   assert np.abs(tau - np.asarray(tau_pts)).max() < 0.05 * np.abs(tau).max()
 
 
-def test_wrench_swing_foot_carries_nothing_and_float32_is_accurate(h1_wrench):
+@pytest.mark.slow
+def test_wrench_swing_foot_carries_nothing_and_float32_is_accurate(h1_wrench, standing,
+                                                                    cast):
   r, dyn, ref, cfg = h1_wrench
-  ctl = jax.jit(C.control, static_argnums=2)
+  ctl = jax.jit(controller.control, static_argnums=2)
   one_foot = ref._replace(stance=np.array([1.0, 0.0]))
-  tau, diag = ctl(_cast(dyn, jnp.float32), _cast(one_foot, jnp.float32), cfg)
+  tau, diag = ctl(cast(dyn, jnp.float32), cast(one_foot, jnp.float32), cfg)
   assert np.abs(np.asarray(diag.contact_forces)[1]).max() < 1e-3 * r.total_mass * 9.81
   assert np.all(np.isfinite(np.asarray(tau)))
   worst = 0.0
   for seed in range(3):
-    _, dyn_p, ref_p = _standing("h1_2", perturb=0.02, seed=seed)
+    _, dyn_p, ref_p = standing("h1_2", perturb=0.02, seed=seed)
     ref_p = ref_p._replace(dcm=ref_p.dcm + np.array([0.02, -0.01, 0.0]))
     with jax.enable_x64(True):
-      tau64, d64 = ctl(_cast(dyn_p, jnp.float64), _cast(ref_p, jnp.float64), cfg)
-    tau32, d32 = ctl(_cast(dyn_p, jnp.float32), _cast(ref_p, jnp.float32), cfg)
+      tau64, d64 = ctl(cast(dyn_p, jnp.float64), cast(ref_p, jnp.float64), cfg)
+    tau32, d32 = ctl(cast(dyn_p, jnp.float32), cast(ref_p, jnp.float32), cfg)
     assert not bool(d32.fallback) and not bool(d64.fallback)
     worst = max(worst, np.abs(np.asarray(tau32) - np.asarray(tau64)).max()
                 / np.abs(np.asarray(tau64)).max())
@@ -126,22 +127,23 @@ def test_wrench_swing_foot_carries_nothing_and_float32_is_accurate(h1_wrench):
 
 def test_config_rejects_unknown_contact_model():
   with pytest.raises(ValueError, match="contact_model"):
-    C.WBCConfig.for_robot(robots.load("bruce"), contact_model="patch")
+    controller.WBCConfig.for_robot(robots.load("bruce"), contact_model="patch")
 
 
 def test_defaults_are_wrench_for_flat_feet_and_points_for_line_feet():
   for name, model, iters, n_vars in [("kangaroo", "wrench", 14, 30), ("h1_2", "wrench", 14, 30),
                                      ("bruce", "points", 18, 28)]:
     r = robots.load(name)
-    cfg = C.WBCConfig.for_robot(r)
+    cfg = controller.WBCConfig.for_robot(r)
     assert (cfg.contact_model, cfg.iterations) == (model, iters), name
     assert r.mj_model.nv + (12 if model == "wrench" else 3 * r.contact_site_ids.size) == n_vars
   # Overrides win, and the budget follows an overridden model unless it is given too.
   r = robots.load("h1_2")
-  assert C.WBCConfig.for_robot(r, contact_model="points").iterations == 20
-  assert C.WBCConfig.for_robot(r, iterations=25).iterations == 25
+  assert controller.WBCConfig.for_robot(r, contact_model="points").iterations == 20
+  assert controller.WBCConfig.for_robot(r, iterations=25).iterations == 25
 
 
+@pytest.mark.slow
 def test_kangaroo_walks_with_point_forces_too():
   # The default (wrench) walks in test_wbc; the paper's point-force QP must keep walking.
   out = walk.walk("kangaroo", "0.2,0,0", 2.5, "mujoco", wbc_overrides={"contact_model": "points"})
@@ -149,15 +151,17 @@ def test_kangaroo_walks_with_point_forces_too():
   assert out["dcm_error_cm_mean"] < 3.0 and out["foot_error_cm_mean"] < 1.0
 
 
+@pytest.mark.slow
 def test_wrench_controller_with_dense_solver_uses_no_lapack(h1_wrench):
   # The env's CPU batches rely on this ("auto" is "dense" on a CPU): batched LAPACK calls
   # can deadlock jaxlib on small CPUs, and the wrench diagnostics must not bring one back.
   _, dyn, ref, cfg = h1_wrench
-  dense = C.WBCConfig.for_robot(robots.load("h1_2"), contact_model="wrench", qp_solver="dense")
+  dense = controller.WBCConfig.for_robot(robots.load("h1_2"), contact_model="wrench",
+                                         qp_solver="dense")
   batch = lambda t: jax.tree.map(lambda a: jnp.stack([jnp.asarray(a, jnp.float32)] * 4), t)
-  hlo = jax.jit(jax.vmap(lambda d, r: C.control(d, r, dense))).lower(
+  hlo = jax.jit(jax.vmap(lambda d, r: controller.control(d, r, dense))).lower(
       batch(dyn), batch(ref)).as_text()
   assert "lapack" not in hlo
   points = dataclasses.replace(dense, contact_model="points")
-  assert "lapack" not in jax.jit(jax.vmap(lambda d, r: C.control(d, r, points))).lower(
+  assert "lapack" not in jax.jit(jax.vmap(lambda d, r: controller.control(d, r, points))).lower(
       batch(dyn), batch(ref)).as_text()

@@ -14,103 +14,90 @@ return (the reward of Table III without R_τ, summed over the episode).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
+import os
 import sys
 import time
-from typing import Callable, Optional
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from train import env as env_lib
+from train import evaluator as evaluator_lib
+from train import export as export_lib
+from train.envs import biped
+from train.envs import mbc as mbc_lib
 
 POLICIES = ("base", "oracle", "mbc")
 
 
-def make_policy_step(env: env_lib.BipedEnv, policy: str, actor: Optional[Callable] = None):
-  """(state, carry) -> (state, carry) for one control step of a scripted or learned policy."""
-  if policy == "base":
-    return lambda s, c: (env.step(s, jnp.zeros((env.action_size,))), c)
-  if policy == "oracle":
-    return lambda s, c: (env.step(s, s.info["oracle_torque"]), c)
-  if policy == "mbc":
-    return lambda s, c: (env.step_mbc(s), c)
-  if policy == "learned":
-    def step(s, c):
-      c, a = actor(c, s.obs["state"])
-      return env.step(s, a), c
-    return step
-  raise ValueError(f"unknown policy {policy!r}; choose from {POLICIES} or --checkpoint")
+def scripted_policy(name: str, env) -> evaluator_lib.Policy:
+  """Base (zero residual), Oracle (τ*, on a direct-torque env) or MBC (its env ignores the
+  action)."""
+  zeros = jnp.zeros((env.action_size,))
+  if name in ("base", "mbc"):
+    return evaluator_lib.Policy(lambda: (), lambda params, c, s: (c, zeros))
+  if name == "oracle":
+    return evaluator_lib.Policy(lambda: (), lambda params, c, s: (c, s.info["oracle_torque"]))
+  raise ValueError(f"unknown policy {name!r}; choose from {POLICIES} or --checkpoint")
+
+
+def exported_policy(exported: export_lib.ExportedPolicy) -> evaluator_lib.Policy:
+  return evaluator_lib.Policy(exported.init_carry,
+                              lambda params, c, s: exported.policy_fn(c, s.obs["state"]))
+
+
+def make_env(robot: str, policy: str, config: biped.EnvConfig, residual: Optional[bool] = None):
+  """The env a policy is evaluated in: direct torque for the oracle, MBC's wrapper for MBC."""
+  if residual is None:
+    residual = policy != "oracle"
+  env = biped.BipedEnv(robot, config, residual=residual)
+  return mbc_lib.MBC(env) if policy == "mbc" else env
 
 
 def evaluate(robot: str, policy: str = "base", beta: float = 1.0, episodes: int = 10,
-             seed: int = 0, seconds: float = 5.0, actor=None, init_carry=None, residual=None,
-             record_qpos: bool = False, env_overrides=None) -> dict:
-  """Runs `episodes` batched episodes; returns the paper's metrics (and per-episode arrays)."""
-  if residual is None:
-    residual = policy != "oracle"
-  env = env_lib.BipedEnv(robot, residual=residual, beta=beta, episode_seconds=seconds,
-                         **(env_overrides or {}))
-  n_steps = env.config.episode_length
-  step = make_policy_step(env, policy, actor)
-  carry0 = init_carry if init_carry is not None else jnp.zeros(())
+             seed: int = 0, seconds: float = 5.0, exported=None, residual=None,
+             record_qpos: bool = False, env_config: Optional[biped.EnvConfig] = None) -> dict:
+  """Runs `episodes` batched episodes; returns the paper's metrics (and per-episode arrays).
 
-  def run(key):
-    state = env.reset(key)
-
-    def body(c, _):
-      s, carry, alive = c
-      s, carry = step(s, carry)
-      m = s.metrics
-      out = (alive, m["dcm_error"], m["foot_error"], m["return_no_torque"], s.done,
-             s.data.qpos if record_qpos else jnp.zeros(()))
-      alive = alive * (1.0 - s.done)
-      return (s, carry, alive), out
-
-    _, (alive, dcm, foot, ret, done, qpos) = jax.lax.scan(
-        body, (state, carry0, jnp.ones(())), None, length=n_steps)
-    return alive, dcm, foot, ret, done, qpos
-
-  keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
+  Args:
+    robot, policy: the env and "base", "oracle", "mbc" or "learned" (with `exported`).
+    beta, seconds: set on `env_config` (default `EnvConfig()`).
+    exported: an `export.ExportedPolicy` for "learned".
+    residual: the learned policy's action is residual (default: all but the oracle's).
+    record_qpos: also return the true qpos of every step ("_qpos") and the env ("_env").
+  """
+  import dataclasses  # pylint: disable=g-import-not-at-top
+  config = dataclasses.replace(env_config or biped.EnvConfig(), beta=float(beta),
+                               episode_seconds=float(seconds))
+  env = make_env(robot, policy, config, residual)
+  pol = exported_policy(exported) if policy == "learned" else scripted_policy(policy, env)
+  run = evaluator_lib.make_evaluator(env, pol, episodes, config.episode_length, record_qpos)
   t0 = time.perf_counter()
-  alive, dcm, foot, ret, done, qpos = jax.device_get(jax.jit(jax.vmap(run))(keys))
+  ep = jax.device_get(run((), jax.random.PRNGKey(seed)))
   wall = time.perf_counter() - t0
-  alive = np.asarray(alive)  # (E, T): 1 while the episode runs (the terminating step included)
-  terminated = (np.asarray(done) * alive).sum(axis=1) > 0
-  steps = alive.sum(axis=1)
-  per_ep = lambda x: (np.asarray(x) * alive).sum(axis=1) / np.maximum(steps, 1)
-  dcm_ep, foot_ep = 100 * per_ep(dcm), 100 * per_ep(foot)
-  ret_ep = (np.asarray(ret) * alive).sum(axis=1)
-  out = {
-      "robot": robot, "policy": policy, "beta": beta, "episodes": episodes, "seed": seed,
-      "seconds": seconds,
-      "success_rate": float(100 * np.mean(~terminated)),
-      "dcm_tracking_cm": [float(dcm_ep.mean()), float(dcm_ep.std())],
-      "foot_tracking_cm": [float(foot_ep.mean()), float(foot_ep.std())],
-      "return": float(ret_ep.mean()),
-      "survived_s": [float(x) for x in steps * env.dt],
-      "wall_time_s": round(wall, 2),
-  }
+  out = {"robot": robot, "policy": policy, "beta": beta, "episodes": episodes, "seed": seed,
+         "seconds": seconds, **evaluator_lib.paper_metrics(ep, env.dt),
+         "wall_time_s": round(wall, 2)}
   if record_qpos:
-    out["_qpos"] = np.asarray(qpos)
+    out["_qpos"] = np.asarray(ep.qpos)
     out["_env"] = env
   return out
 
 
 def _video(path, env, qpos, alive_steps, fps=30):
-  import mujoco
-  from wbc_jax.walk import _frame, _renderer, _write_video
-  r = _renderer(env.mj_model)
+  import mujoco  # pylint: disable=g-import-not-at-top
+  from wbc_jax import render  # pylint: disable=g-import-not-at-top
+  r = render.renderer(env.mj_model)
   d = mujoco.MjData(env.mj_model)
   every = max(1, int(round(1 / (fps * env.dt))))
   frames = []
   for q in qpos[:alive_steps:every]:
     d.qpos[:] = q
     mujoco.mj_forward(env.mj_model, d)
-    frames.append(_frame(r, env.mj_model, d))
-  _write_video(path, frames, fps)
+    frames.append(render.frame(r, env.mj_model, d))
+  render.write_video(path, frames, fps)
 
 
 def main(argv=None) -> int:
@@ -135,7 +122,7 @@ def main(argv=None) -> int:
             "from its export", file=sys.stderr)
       return 2
     try:
-      kw["env_overrides"] = {"wbc_overrides": env_lib.parse_wbc_overrides(args.wbc)}
+      kw["env_config"] = biped.EnvConfig(wbc_overrides=biped.parse_wbc_overrides(args.wbc))
     except ValueError as e:
       print(f"error: {e}", file=sys.stderr)
       return 2
@@ -143,13 +130,12 @@ def main(argv=None) -> int:
   robot = args.robot
   trained_steps = None
   if args.checkpoint:
-    import os
-    from train import networks
     path = args.checkpoint
     if os.path.isdir(os.path.join(path, "export")):
       path = os.path.join(path, "export")
     try:
-      actor, init_carry, exported = networks.load_exported(path)
+      loaded = export_lib.load_exported(path)
+      exported = loaded.config
     except (OSError, ValueError, KeyError) as e:
       print(f"error: cannot load an exported policy from {args.checkpoint}: {e}", file=sys.stderr)
       return 2
@@ -160,12 +146,11 @@ def main(argv=None) -> int:
       return 2
     robot = robot or exported_robot
     try:  # the base controller the policy was trained on (contact model, QP iterations)
-      settings = env_lib.export_settings(exported)
+      settings = biped.EnvConfig(**export_lib.export_settings(exported))
     except ValueError as e:
       print(f"error: {args.checkpoint}: {e}", file=sys.stderr)
       return 2
-    kw = dict(actor=actor, init_carry=init_carry(), residual=exported.get("residual", True),
-              env_overrides=settings)
+    kw = dict(exported=loaded, residual=exported.get("residual", True), env_config=settings)
     policy = "learned"
     trained_steps = exported.get("env_steps")
   robot = robot or "kangaroo"

@@ -240,3 +240,18 @@ def compute_loss(params: Dict[str, Any], normalizer: Dict[str, networks_lib.Runn
       "policy/sup_error": jnp.mean(jnp.abs(mean - data.sup_target)),
   }
   return loss, metrics
+
+
+def take_minibatches(rollout: Rollout, env_index: jax.Array,
+                      num_minibatches: int) -> Rollout:
+  """Envs `env_index` (in that order) split into M minibatches along the env axis."""
+
+  def split_envs(x, axis):
+    x = jnp.take(x, env_index, axis=axis)
+    x = jnp.reshape(x, x.shape[:axis] + (num_minibatches, -1) + x.shape[axis + 1:])
+    return jnp.moveaxis(x, axis, 0)
+
+  return Rollout(
+      transitions=jax.tree.map(lambda x: split_envs(x, 1), rollout.transitions),
+      initial_carry=jax.tree.map(lambda x: split_envs(x, 0), rollout.initial_carry),
+      bootstrap_obs=jax.tree.map(lambda x: split_envs(x, 0), rollout.bootstrap_obs))

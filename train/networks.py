@@ -10,26 +10,21 @@ The actor is a Gaussian over torque in N·m (no tanh squashing):
 so the network works in units of the torque limit and the loss in N·m. The output layer starts
 near zero, so a residual policy starts as the Base policy.
 
-This module depends on flax/jax/numpy only: `load_exported` rebuilds a trained policy without the
-training code, for plain-MuJoCo replay.
+This module depends on flax/jax/numpy only, so that `train.export.load_exported` rebuilds a
+trained policy without the training code, for plain-MuJoCo replay.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import os
 from typing import Any, Callable, Dict, NamedTuple, Sequence, Tuple
 
 from flax import linen as nn
-from flax import serialization
 from flax import struct
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-EXPORT_FORMAT = "train.networks/v1"
 
 Carry = Any  # tuple over LSTM layers of (c, h), each (..., size); () for the MLP actor.
 
@@ -238,77 +233,3 @@ def gaussian_log_prob(x: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.
 def gaussian_entropy(log_std: jax.Array) -> jax.Array:
   """Entropy of a diagonal Gaussian, summed over the last axis: (..., nu) -> (...)."""
   return jnp.sum(log_std + 0.5 * math.log(2.0 * math.pi * math.e), axis=-1)
-
-
-# ---------------------------------------------------------------------------------------------
-# Export.
-
-
-def export_policy(directory: str, networks: PPONetworks, policy_params: Any,
-                  state_statistics: RunningStatistics, normalize_observations: bool = True,
-                  extra_config: Dict[str, Any] | None = None) -> None:
-  """Writes `directory/params.msgpack` and `directory/config.json`.
-
-  params.msgpack (flax.serialization) holds `{"policy": actor params, "obs_mean": (obs_size,),
-  "obs_std": (obs_size,)}`; config.json holds the network config, sizes and action scale, enough
-  for `load_exported` to rebuild the deterministic policy.
-  """
-  os.makedirs(directory, exist_ok=True)
-  n = networks.observation_size["state"][-1]
-  if normalize_observations:
-    mean, std = np.asarray(state_statistics.mean), np.asarray(state_statistics.std)
-  else:
-    mean, std = np.zeros((n,), np.float32), np.ones((n,), np.float32)
-  blob = {"policy": jax.device_get(policy_params), "obs_mean": mean, "obs_std": std}
-  with open(os.path.join(directory, "params.msgpack"), "wb") as f:
-    f.write(serialization.to_bytes(blob))
-  config = {
-      "format": EXPORT_FORMAT,
-      "network": dataclasses.asdict(networks.config),
-      "observation_size": n,
-      "action_size": networks.action_size,
-      "action_scale": list(networks.actor.action_scale),
-      **(extra_config or {}),
-  }
-  with open(os.path.join(directory, "config.json"), "w") as f:
-    json.dump(config, f, indent=2)
-
-
-class ExportedPolicy(NamedTuple):
-  """A deterministic policy rebuilt from an export.
-
-  Attributes:
-    policy_fn: `(carry, obs (..., obs_size)) -> (carry, action_mean (..., nu))`, jitted; obs is
-      the raw (unnormalized) actor observation, or a dict with key "state".
-    init_carry: `(batch_shape=()) -> carry` of zeros, to call at each episode start.
-    config: the export's config.json.
-  """
-  policy_fn: Callable[[Carry, Any], Tuple[Carry, jax.Array]]
-  init_carry: Callable[..., Carry]
-  config: Dict[str, Any]
-
-
-def load_exported(directory: str) -> ExportedPolicy:
-  """Loads `export_policy`'s output (needs only flax and jax)."""
-  with open(os.path.join(directory, "config.json")) as f:
-    config = json.load(f)
-  with open(os.path.join(directory, "params.msgpack"), "rb") as f:
-    blob = serialization.msgpack_restore(f.read())
-  net_cfg = network_config_from_dict(config["network"])
-  actor = Actor(int(config["action_size"]), tuple(config["action_scale"]), net_cfg)
-  params = jax.tree.map(jnp.asarray, blob["policy"])
-  stats = RunningStatistics(count=jnp.ones(()), mean=jnp.asarray(blob["obs_mean"]),
-                            summed_variance=jnp.zeros_like(blob["obs_std"]),
-                            std=jnp.asarray(blob["obs_std"]))
-
-  @jax.jit
-  def policy_fn(carry, obs):
-    if isinstance(obs, dict):
-      obs = obs["state"]
-    carry, mean, _ = actor.apply(params, carry, normalize(stats, obs, net_cfg.obs_clip))
-    return carry, mean
-
-  def init(batch_shape: Tuple[int, ...] = ()) -> Carry:
-    return init_carry(net_cfg, tuple(batch_shape))
-
-  return ExportedPolicy(policy_fn, init, config)

@@ -10,19 +10,8 @@ One update:
      the T steps.
   3. Merge the rollout's observations into the running normalizer.
 
-Data-parallel training (`make_ppo(..., devices=[...])`, see docs/multi_gpu.md): the B envs are
-split over a 1-D device mesh (axis `ENV_AXIS`), and one update computes the same numbers as on one
-device with the same B, up to float summation order:
-  - the rollout runs per device (`jax.shard_map`) on B / N envs; each device draws the (B, nu)
-    action noise of the whole batch and keeps its rows, so every env gets the noise it would get
-    on one device; episode sums are `psum`med;
-  - the rollout is then all-gathered once per update; every device draws the same permutation
-    and takes its B / (M N) envs of each of the M minibatches, so minibatch m is the same set of
-    envs as on one device;
-  - the loss is written on global, env-sharded arrays (XLA SPMD), so its means, the advantage
-    normalization and the gradient are over the whole minibatch: the gradient all-reduce is
-    inserted by the compiler; params and optimizer state are replicated;
-  - the normalizer is updated from the gathered rollout: the single-device computation itself.
+With `make_ppo(..., devices=[...])` the same update runs data-parallel over several devices and
+processes, computing the same numbers (`train.parallel`, docs/multi_gpu.md).
 
 Methods (`METHODS`): `bor` residual with w_sup = 10 (the paper's), `or` direct torque with
 w_sup = 10, `resrl` residual with w_sup = 0 (the env keeps its R_tau reward), `il` w_rl = 0.
@@ -31,20 +20,18 @@ w_sup = 10, `resrl` residual with w_sup = 0 (the env keeps its R_tau reward), `i
 from __future__ import annotations
 
 import dataclasses
-import functools
-import json
-import os
-import time
-from typing import Any, Callable, Dict, Mapping, NamedTuple, Optional, Sequence, Union
+from typing import Any, Callable, Dict, Mapping, NamedTuple, Optional, Sequence
 
 from flax import struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
+from train import config as config_lib
+from train import envs
 from train import losses
 from train import networks as networks_lib
+from train import parallel
 from train import wrappers
 
 
@@ -86,7 +73,8 @@ class PPOConfig:
       does not terminate within them.
     seed: PRNG seed.
     network: actor/critic sizes.
-    env_kwargs: extra env constructor arguments (e.g. {"beta": 1.0}).
+    env: the env's config (`train.envs.default_config(robot)`; e.g. `EnvConfig(beta=1.0)`),
+      None for an env that takes none.
   """
   robot: str = "point_mass_oracle"
   method: str = "bor"
@@ -117,7 +105,7 @@ class PPOConfig:
   eval_length: int = 0
   seed: int = 0
   network: networks_lib.NetworkConfig = networks_lib.NetworkConfig()
-  env_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+  env: Any = None
 
   @property
   def steps_per_update(self) -> int:
@@ -134,91 +122,40 @@ METHODS: Dict[str, Dict[str, Any]] = {
 
 def config_to_dict(cfg: PPOConfig) -> Dict[str, Any]:
   """JSON-ready dict of a config."""
-  d = dataclasses.asdict(cfg)
-  d["env_kwargs"] = dict(cfg.env_kwargs)
-  return json.loads(json.dumps(d))
+  return config_lib.to_dict(cfg)
 
 
 def config_from_dict(d: Mapping[str, Any]) -> PPOConfig:
-  """Inverse of `config_to_dict`; unknown keys raise."""
+  """Inverse of `config_to_dict` (its env config is the robot's, with the saved fields set).
+
+  Raises:
+    config.ConfigError: an unknown key or a bad value.
+  """
   d = dict(d)
-  net = networks_lib.network_config_from_dict(d.pop("network", {}))
-  return with_overrides(PPOConfig(network=net), d)
-
-
-def _coerce(value: Any, like: Any, key: str) -> Any:
-  """Converts a CLI string (or JSON value) to the type of the field's current value."""
-  if isinstance(value, str) and not isinstance(like, str):
-    text = value.strip()
-    if isinstance(like, bool):
-      if text.lower() not in ("true", "false", "1", "0"):
-        raise ValueError(f"{key}: expected a bool, got {value!r}")
-      return text.lower() in ("true", "1")
-    if isinstance(like, tuple):
-      text = text.strip("()[] ")
-      return tuple(int(x) if x.strip().lstrip("-").isdigit() else float(x)
-                   for x in text.split(",") if x.strip())
-    value = json.loads(text)
-  if isinstance(like, bool):
-    return bool(value)
-  if isinstance(like, int):
-    if float(value) != int(float(value)):
-      raise ValueError(f"{key}: expected an int, got {value!r}")
-    return int(float(value))
-  if isinstance(like, float):
-    return float(value)
-  if isinstance(like, tuple):
-    return tuple(value)
-  if isinstance(like, Mapping):
-    return dict(value)
-  return value
-
-
-def with_overrides(cfg: PPOConfig, overrides: Mapping[str, Any]) -> PPOConfig:
-  """Returns cfg with `overrides` applied; keys may be dotted ("network.lstm_sizes",
-  "env_kwargs.beta"); string values are parsed to the field's type (as from `--set k=v`)."""
-  top: Dict[str, Any] = {}
-  net: Dict[str, Any] = {}
-  env_kwargs = dict(cfg.env_kwargs)
-  names = {f.name for f in dataclasses.fields(PPOConfig)}
-  net_names = {f.name for f in dataclasses.fields(networks_lib.NetworkConfig)}
-  for key, value in overrides.items():
-    head, _, rest = key.partition(".")
-    if head == "network" and rest:
-      if rest not in net_names:
-        raise KeyError(f"unknown network field {rest!r}; known: {sorted(net_names)}")
-      net[rest] = _coerce(value, getattr(cfg.network, rest), key)
-    elif head == "network" and isinstance(value, Mapping):
-      for k, v in value.items():
-        net[k] = _coerce(v, getattr(cfg.network, k), f"network.{k}")
-    elif head == "env_kwargs" and rest:
-      env_kwargs[rest] = json.loads(value) if _is_json(value) else value
-    elif key in names:
-      top[key] = _coerce(value, getattr(cfg, key), key)
-    else:
-      raise KeyError(f"unknown config field {key!r}; known: {sorted(names)}")
-  if "env_kwargs" in top:
-    env_kwargs = dict(top.pop("env_kwargs"))
-  return dataclasses.replace(cfg, network=dataclasses.replace(cfg.network, **net),
-                             env_kwargs=env_kwargs, **top)
-
-
-def _is_json(value: Any) -> bool:
-  if not isinstance(value, str):
-    return False
+  robot = d.get("robot", PPOConfig.robot)
   try:
-    json.loads(value)
-    return True
-  except ValueError:
-    return False
+    env = envs.default_config(robot)
+  except KeyError as e:
+    raise config_lib.ConfigError(e.args[0]) from None
+  return config_lib.from_dict(PPOConfig(robot=robot, env=env), d)
 
 
-def make_config(method: str = "bor", **overrides: Any) -> PPOConfig:
-  """The preset of `method` (see `METHODS`) with `overrides` (dotted keys allowed) on top."""
+def make_config(method: str = "bor", robot: str = PPOConfig.robot,
+                **overrides: Any) -> PPOConfig:
+  """The preset of `method` (see `METHODS`) for env `robot` (its default env config), with
+  `overrides` (dotted keys: "network.lstm_sizes", "env.beta") on top.
+
+  Raises:
+    config.ConfigError: an unknown method, key or a bad value.
+  """
   if method not in METHODS:
-    raise KeyError(f"unknown method {method!r}; expected one of {sorted(METHODS)}")
-  cfg = with_overrides(PPOConfig(), {"method": method, **METHODS[method]})
-  return with_overrides(cfg, overrides)
+    raise config_lib.ConfigError(f"unknown method {method!r}; expected one of {sorted(METHODS)}")
+  try:
+    env = envs.default_config(robot)
+  except KeyError as e:
+    raise config_lib.ConfigError(e.args[0]) from None
+  cfg = dataclasses.replace(PPOConfig(robot=robot, env=env), method=method, **METHODS[method])
+  return config_lib.override(cfg, overrides)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -268,11 +205,14 @@ class PPO(NamedTuple):
     init: `(key) -> TrainingState`.
     reset: `(key) -> RolloutState`.
     unroll: `(policy_params, normalizer, RolloutState, key) -> (Rollout, RolloutState, stats)`.
-    training_step: jitted `(TrainingState, RolloutState) -> (TrainingState, RolloutState, metrics)`.
-    mesh: the 1-D device mesh (axis `ENV_AXIS`) of data-parallel training; None on one device.
+    rollout_step: jitted `(TrainingState, RolloutState) -> (Rollout, RolloutState, stats)`, the
+      experience of one update (env steps and policy forward passes).
+    update_step: jitted `(TrainingState, Rollout, stats) -> (TrainingState, metrics)`, the
+      learning half of one update (GAE, every epoch of SGD, the normalizer).
+    mesh: the 1-D device mesh (axis `parallel.ENV_AXIS`) of data-parallel training; None on one device.
       With a mesh, `init` returns a replicated state, `reset` an env-sharded `RolloutState`, and
       `unroll` is the per-device function (call it inside `shard_map`).
-    place: `(TrainingState) -> TrainingState` on the devices `training_step` expects (e.g. a
+    place: `(TrainingState) -> TrainingState` on the devices `rollout_step` expects (e.g. a
       restored checkpoint; replicated over the mesh); identity on one device.
   """
   networks: networks_lib.PPONetworks
@@ -281,9 +221,17 @@ class PPO(NamedTuple):
   init: Callable
   reset: Callable
   unroll: Callable
-  training_step: Callable
+  rollout_step: Callable
+  update_step: Callable
   mesh: Optional[jax.sharding.Mesh] = None
   place: Callable = lambda ts: ts
+
+  def training_step(self, ts: "TrainingState", rs: "RolloutState"):
+    """One whole update: `(TrainingState, RolloutState) -> (TrainingState, RolloutState,
+    metrics)`."""
+    rollout, rs, stats = self.rollout_step(ts, rs)
+    ts, metrics = self.update_step(ts, rollout, stats)
+    return ts, rs, metrics
 
 
 def sup_target(info: Mapping[str, jax.Array], residual: bool) -> jax.Array:
@@ -303,97 +251,7 @@ def shuffle_minibatches(rollout: losses.Rollout, key: jax.Array,
   num_envs = rollout.transitions.reward.shape[1]
   perm = jax.random.permutation(key, num_envs)
 
-  return _take_minibatches(rollout, perm, num_minibatches)
-
-
-def _take_minibatches(rollout: losses.Rollout, env_index: jax.Array,
-                      num_minibatches: int) -> losses.Rollout:
-  """Envs `env_index` (in that order) split into M minibatches along the env axis."""
-
-  def split_envs(x, axis):
-    x = jnp.take(x, env_index, axis=axis)
-    x = jnp.reshape(x, x.shape[:axis] + (num_minibatches, -1) + x.shape[axis + 1:])
-    return jnp.moveaxis(x, axis, 0)
-
-  return losses.Rollout(
-      transitions=jax.tree.map(lambda x: split_envs(x, 1), rollout.transitions),
-      initial_carry=jax.tree.map(lambda x: split_envs(x, 0), rollout.initial_carry),
-      bootstrap_obs=jax.tree.map(lambda x: split_envs(x, 0), rollout.bootstrap_obs))
-
-
-def shard_of_minibatches(rollout: losses.Rollout, key: jax.Array, num_minibatches: int,
-                         num_shards: int, shard_index: jax.Array) -> losses.Rollout:
-  """This shard's part of every minibatch of `shuffle_minibatches(rollout, key, ...)`.
-
-  `rollout` holds all B envs; with the same key, minibatch m of `shuffle_minibatches` is the
-  concatenation over shards s = 0..N-1 of minibatch m here: [T, B, ...] -> [M, T, B / (M N), ...]
-  (initial carry and bootstrap observation [B, ...] -> [M, B / (M N), ...]).
-
-  Args:
-    rollout: `Rollout` of the whole batch, [T, B] transitions.
-    key: the epoch's shuffle key (the same on every shard).
-    num_minibatches: M; M * N must divide B.
-    num_shards: N.
-    shard_index: () int, this shard's index in [0, N).
-  """
-  num_envs = rollout.transitions.reward.shape[1]
-  perm = jax.random.permutation(key, num_envs)
-  mine = jnp.reshape(perm, (num_minibatches, num_shards, -1))[:, shard_index]
-  mine = jnp.reshape(mine, (-1,))
-
-  return _take_minibatches(rollout, mine, num_minibatches)
-
-
-ENV_AXIS = "envs"  # mesh axis name of data-parallel training
-
-
-def resolve_devices(spec: Union[int, str] = 1) -> list:
-  """The devices of data-parallel training: `spec` ("all" or N) local devices of every process.
-
-  Ordered process by process, so process p owns a contiguous block of the global env batch
-  (after `jax.distributed.initialize`, B = num_processes * N * envs per device).
-
-  Raises:
-    ValueError: N is not positive or above `jax.local_device_count()`.
-  """
-  local = jax.local_device_count()
-  n = local if str(spec).strip().lower() == "all" else int(spec)
-  if not 1 <= n <= local:
-    raise ValueError(f"--devices {spec}: this process has {local} local device(s) "
-                     f"({jax.local_devices()[0].platform})")
-  by_process: Dict[int, list] = {}
-  for d in jax.devices():
-    by_process.setdefault(d.process_index, []).append(d)
-  return [d for p in sorted(by_process) for d in sorted(by_process[p], key=lambda d: d.id)[:n]]
-
-
-def initialize_distributed() -> None:
-  """Multi-host start: `jax.distributed.initialize()`, before any device is used.
-
-  jax 0.10 itself reads only JAX_COORDINATOR_ADDRESS ("host:port" of process 0; also
-  JAX_COORDINATOR_PORT, JAX_LOCAL_DEVICE_IDS) and otherwise auto-detects SLURM, Open MPI
-  (mpirun), Kubernetes and Cloud TPU. On a bare cluster set JAX_NUM_PROCESSES and JAX_PROCESS_ID
-  as well: this function passes them on (as `num_processes` / `process_id`).
-  """
-  kwargs = {}
-  for var, arg in (("JAX_NUM_PROCESSES", "num_processes"), ("JAX_PROCESS_ID", "process_id")):
-    if os.environ.get(var, "").strip():
-      kwargs[arg] = int(os.environ[var])
-  jax.distributed.initialize(**kwargs)
-
-
-def _action_noise(key: jax.Array, shape, axis_name: Optional[str]) -> jax.Array:
-  """Standard normal action noise of this device's envs, shape (b, nu).
-
-  Under `shard_map` every device draws the (N b, nu) noise of the whole batch from the same key
-  and keeps its own rows, so env i gets the same noise for any device count (N b nu normals per
-  step per device, negligible next to an env step).
-  """
-  if axis_name is None:
-    return jax.random.normal(key, shape)
-  rows = shape[0]
-  full = jax.random.normal(key, (rows * jax.lax.axis_size(axis_name),) + tuple(shape[1:]))
-  return jax.lax.dynamic_slice_in_dim(full, jax.lax.axis_index(axis_name) * rows, rows)
+  return losses.take_minibatches(rollout, perm, num_minibatches)
 
 
 def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PPO:
@@ -402,8 +260,8 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
   Args:
     env: a single env following the `train.envs` contract.
     cfg: the run's config; `cfg.num_envs` is the global batch B.
-    devices: more than one device (e.g. `resolve_devices("all")`) trains data-parallel over them
-      (see the module docstring); None or one device is the single-device path.
+    devices: more than one device (e.g. `train.parallel.resolve_devices("all")`) trains
+      data-parallel over them; None or one device is the single-device path.
 
   Raises:
     ValueError: num_minibatches (times the device count) does not divide num_envs.
@@ -461,7 +319,7 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
       obs = networks_lib.normalize(normalizer["state"], env_state.obs["state"],
                                    cfg.network.obs_clip)
       policy_carry, mean, log_std = nets.actor.apply(policy_params, policy_carry, obs)
-      action = mean + jnp.exp(log_std) * _action_noise(key_t, mean.shape, axis_name)
+      action = mean + jnp.exp(log_std) * parallel.action_noise(key_t, mean.shape, axis_name)
       next_state = train_env.step(env_state, action)
       truncation = next_state.info["truncation"]
       transition = losses.Transition(
@@ -496,13 +354,20 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
     metrics["grad_norm"] = optax.tree.norm(grads)
     return (params, opt_state, normalizer), metrics
 
-  def make_training_step(unroll_fn, gather_fn, minibatch_fn):
-    """One update from its three device-dependent parts: `unroll_fn` as `unroll`,
+  def make_steps(unroll_fn, gather_fn, minibatch_fn):
+    """The two halves of one update from their device-dependent parts: `unroll_fn` as `unroll`,
     `gather_fn(rollout) -> rollout` (the whole batch for the normalizer and the minibatches),
-    `minibatch_fn(rollout, key) -> [M, ...] minibatches`."""
-    def training_step(ts: TrainingState, rs: RolloutState):
-      rng, k_unroll, k_sgd = jax.random.split(ts.rng, 3)
-      rollout, rs, stats = unroll_fn(ts.params["policy"], ts.normalizer, rs, k_unroll)
+    `minibatch_fn(rollout, key) -> [M, ...] minibatches`.
+
+    Returns (rollout_step, update_step): `rollout_step(ts, rs) -> (rollout, rs, stats)` collects
+    the experience of the update and `update_step(ts, rollout, stats) -> (ts, metrics)` learns
+    from it; both split `ts.rng` the same way, so the pair computes one fused update."""
+    def rollout_step(ts: TrainingState, rs: RolloutState):
+      _, k_unroll, _ = jax.random.split(ts.rng, 3)
+      return unroll_fn(ts.params["policy"], ts.normalizer, rs, k_unroll)
+
+    def update_step(ts: TrainingState, rollout: losses.Rollout, stats):
+      rng, _, k_sgd = jax.random.split(ts.rng, 3)
       whole = gather_fn(rollout)
       # Value targets and advantages once, from the critic before this update's epochs.
       whole = losses.with_targets(ts.params, ts.normalizer, whole, nets, cfg)
@@ -518,16 +383,16 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
                       for k in obs_keys}
       metrics = jax.tree.map(jnp.mean, metrics)
       metrics.update({f"episode/{k}": v for k, v in stats.items()})
-      metrics["rollout/reward"] = jnp.mean(rollout.transitions.reward)
+      metrics["rollout/reward"] = jnp.mean(whole.transitions.reward)
       ts = TrainingState(params=params, opt_state=opt_state, normalizer=normalizer,
                          env_steps=ts.env_steps + cfg.steps_per_update,
                          update_steps=ts.update_steps + 1, rng=rng)
-      return ts, rs, metrics
-    return training_step
+      return ts, metrics
+    return rollout_step, update_step
 
   if num_shards == 1:
-    training_step = jax.jit(make_training_step(
-        unroll, lambda r: r, lambda r, k: shuffle_minibatches(r, k, cfg.num_minibatches)))
+    rollout_step, update_step = make_steps(
+        unroll, lambda r: r, lambda r, k: shuffle_minibatches(r, k, cfg.num_minibatches))
     # `init` and `reset` are jitted (op-by-op they would compile hundreds of tiny programs, which
     # costs minutes on a GPU), and every state they or `place` give is committed to the device:
     # the first update then sees the same argument shardings as every later one and compiles once.
@@ -535,231 +400,9 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
     place = lambda tree: jax.device_put(tree, device)
     init_jit, reset_jit = jax.jit(init), jax.jit(reset)
     return PPO(nets, train_env, optimizer, lambda key: place(init_jit(key)),
-               lambda key: place(reset_jit(key)), unroll, training_step, place=place)
-  return _data_parallel(PPO(nets, train_env, optimizer, init, reset, unroll, None), cfg,
-                        devices, make_training_step)
+               lambda key: place(reset_jit(key)), unroll, jax.jit(rollout_step),
+               jax.jit(update_step), place=place)
+  return parallel.data_parallel(PPO(nets, train_env, optimizer, init, reset, unroll, None, None),
+                                cfg, devices, make_steps, RolloutState)
 
 
-def _data_parallel(ppo: PPO, cfg: PPOConfig, devices: Sequence[Any],
-                   make_training_step: Callable) -> PPO:
-  """`ppo` over a 1-D mesh of `devices`: replicated `TrainingState`, env-sharded `RolloutState`."""
-  P = jax.sharding.PartitionSpec
-  mesh = jax.sharding.Mesh(np.asarray(devices), (ENV_AXIS,))
-  num_shards = len(devices)
-  local_envs = cfg.num_envs // num_shards
-  replicated = jax.sharding.NamedSharding(mesh, P())
-  by_env = P(ENV_AXIS)
-  shard_map = functools.partial(jax.shard_map, mesh=mesh)
-
-  def local_reset(keys):
-    return RolloutState(ppo.env.reset(keys), networks_lib.init_carry(cfg.network, (local_envs,)),
-                        jnp.ones((local_envs,)))
-
-  # The same (B, 2) keys as the single-device `reset`; device d resets envs [d b, (d + 1) b).
-  reset_jit = jax.jit(lambda key: shard_map(local_reset, in_specs=by_env, out_specs=by_env)(
-      jax.random.split(key, cfg.num_envs)))
-
-  def local_unroll(policy_params, normalizer, rs, key):
-    rollout, rs, stats = ppo.unroll(policy_params, normalizer, rs, key, ENV_AXIS)
-    return rollout, rs, jax.lax.psum(stats, ENV_AXIS)
-
-  rollout_spec = losses.Rollout(transitions=P(None, ENV_AXIS), initial_carry=by_env,
-                                bootstrap_obs=by_env)
-  unroll = shard_map(local_unroll, in_specs=(P(), P(), by_env, P()),
-                     out_specs=(rollout_spec, by_env, P()))
-
-  def gather(rollout):
-    # Once per update: every device holds the whole [T, B] rollout (B/N x the memory of its own).
-    return jax.lax.with_sharding_constraint(rollout, replicated)
-
-  def local_minibatches(whole, key):
-    return shard_of_minibatches(whole, key, cfg.num_minibatches, num_shards,
-                                jax.lax.axis_index(ENV_AXIS))
-
-  minibatches = shard_map(
-      local_minibatches, in_specs=(P(), P()),
-      out_specs=losses.Rollout(transitions=P(None, None, ENV_AXIS),
-                               initial_carry=P(None, ENV_AXIS), bootstrap_obs=P(None, ENV_AXIS)))
-  env_sharding = jax.sharding.NamedSharding(mesh, by_env)
-  training_step = jax.jit(make_training_step(unroll, gather, minibatches),
-                          in_shardings=(replicated, env_sharding),
-                          out_shardings=(replicated, env_sharding, replicated))
-
-  def place(ts: TrainingState) -> TrainingState:
-    """Replicates a host-side state (identical on every process) over the mesh."""
-    def put(x):
-      x = np.asarray(jax.device_get(x))
-      return jax.make_array_from_callback(x.shape, replicated, lambda index: x[index])
-    return jax.tree.map(put, ts)
-
-  # The jitted init of one device (bit-identical initial params), then replicated.
-  init_jit = jax.jit(ppo.init)
-  return ppo._replace(init=lambda key: place(init_jit(key)),
-                      reset=lambda key: reset_jit(np.asarray(key)), unroll=ppo.unroll,
-                      training_step=training_step, mesh=mesh, place=place)
-
-
-def make_evaluator(env, networks: networks_lib.PPONetworks, cfg: PPOConfig) -> Callable:
-  """`(policy_params, normalizer, key) -> metrics`: Brax-style evaluation of the mean action.
-
-  Runs `cfg.eval_episodes` episodes of the unwrapped `env` for `cfg.eval_length` steps (no
-  auto-reset; an episode counts until its first `done`). Returns `eval/success` (share of episodes
-  with no termination), `eval/return` (summed reward), `eval/length` (steps survived) and, for
-  every scalar env metric, `eval/<name>` averaged over the steps each episode was alive. Jitted
-  once; non-finite metrics count as 0 so a diverged episode cannot poison the means.
-  """
-  length = int(cfg.eval_length or cfg.episode_length)
-  n = int(cfg.eval_episodes)
-  clip = networks.config.obs_clip
-
-  def run(policy_params, normalizer, key):
-    states = jax.vmap(env.reset)(jax.random.split(key, n))
-    carry = networks_lib.init_carry(cfg.network, (n,))
-    zero = jnp.zeros((n,))
-    sums = jax.tree.map(lambda _: zero, states.metrics)
-
-    def body(c, _):
-      s, carry, alive, ret, sums = c
-      obs = networks_lib.normalize(normalizer["state"], s.obs["state"], clip)
-      carry, mean, _ = networks.actor.apply(policy_params, carry, obs)
-      s = jax.vmap(env.step)(s, mean)
-      finite = lambda x: jnp.where(jnp.isfinite(x), x, 0.0)
-      ret = ret + alive * finite(s.reward)
-      sums = jax.tree.map(lambda a, m: a + alive * finite(m), sums, s.metrics)
-      steps = alive
-      alive = alive * (1.0 - s.done)
-      # A finished episode restarts from its first state: its steps no longer count, and a
-      # fallen robot would otherwise keep the batch's contact solver at its iteration limit.
-      s = jax.tree.map(lambda a, b: jnp.where(
-          jnp.reshape(alive > 0, alive.shape + (1,) * (a.ndim - 1)), a, b), s, states)
-      return (s, carry, alive, ret, sums), steps
-
-    (_, _, alive, ret, sums), steps = jax.lax.scan(
-        body, (states, carry, jnp.ones((n,)), zero, sums), None, length=length)
-    survived = jnp.sum(steps, axis=0)
-    out = {"eval/success": jnp.mean(alive), "eval/return": jnp.mean(ret),
-           "eval/length": jnp.mean(survived)}
-    out.update({f"eval/{k}": jnp.sum(v) / jnp.maximum(jnp.sum(survived), 1.0)
-                for k, v in sums.items()})
-    return out
-
-  return jax.jit(run)
-
-
-def eval_steps(cfg: PPOConfig) -> list:
-  """Env-step marks at which `train` evaluates: `num_evals` evenly spaced, ending at the end."""
-  if cfg.num_evals <= 0:
-    return []
-  if cfg.num_evals == 1:
-    return [cfg.num_timesteps]
-  return [round(i * cfg.num_timesteps / (cfg.num_evals - 1)) for i in range(cfg.num_evals)]
-
-
-class EpisodeTracker:
-  """Turns per-update sums of finished episodes into means, keeping the last value when no
-  episode finished in an update."""
-
-  def __init__(self):
-    self.values = {"return": float("nan"), "length": float("nan"), "success": float("nan")}
-
-  def __call__(self, metrics: Dict[str, float]) -> Dict[str, float]:
-    out = {k: v for k, v in metrics.items() if not k.startswith("episode/")}
-    n = metrics.get("episode/done", 0.0)
-    if n > 0:
-      for k in self.values:
-        self.values[k] = metrics[f"episode/{k}"] / n
-    out["episode/count"] = n
-    out.update({f"episode/{k}": v for k, v in self.values.items()})
-    return out
-
-
-class TrainResult(NamedTuple):
-  """Output of `train`: the final state, the PPO functions and every update's metrics."""
-  training_state: TrainingState
-  ppo: PPO
-  metrics: list
-
-
-def train(env, cfg: PPOConfig, *, initial_state: Optional[TrainingState] = None,
-          progress_fn: Optional[Callable[[int, Dict[str, float]], None]] = None,
-          checkpoint_fn: Optional[Callable[[TrainingState], None]] = None,
-          ppo: Optional[PPO] = None) -> TrainResult:
-  """Trains until `cfg.num_timesteps` env steps.
-
-  Args:
-    env: a single env following the `train.envs` contract.
-    cfg: the run's config.
-    initial_state: a restored `TrainingState` to continue from (envs are reset).
-    progress_fn: called after every update with (env_steps, metrics of that update).
-    checkpoint_fn: called with the state every `cfg.checkpoint_every` updates and at the end.
-    ppo: reuse a `make_ppo(env, cfg)` (saves a compile); pass `make_ppo(env, cfg, devices)` to
-      train data-parallel.
-
-  Returns:
-    `TrainResult`.
-  """
-  ppo = ppo or make_ppo(env, cfg)
-  ts = (ppo.place(initial_state) if initial_state is not None
-        else ppo.init(jax.random.PRNGKey(cfg.seed)))
-  reset_key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), int(ts.update_steps))
-  rs = ppo.reset(reset_key)
-  tracker = EpisodeTracker()
-  history = []
-  last_saved = int(ts.update_steps)
-  start = int(ts.env_steps)
-  # A fresh run evaluates at step 0 too; a resumed one only at the marks still ahead.
-  marks = [m for m in eval_steps(cfg) if m > start or m == start == 0]
-  evaluator = make_evaluator(env, ppo.networks, cfg) if marks else None
-  eval_key = jax.random.PRNGKey(cfg.seed + 2)
-
-  def evaluate(ts) -> Dict[str, float]:
-    t0 = time.time()
-    out = evaluator(ts.params["policy"], ts.normalizer, eval_key)
-    out = {k: float(v) for k, v in jax.device_get(out).items()}
-    out["eval/wall_s"] = time.time() - t0
-    out["eval/env_steps"] = int(ts.env_steps)
-    return out
-
-  pending_eval = {}
-  if marks and marks[0] == 0:
-    marks.pop(0)
-    pending_eval = evaluate(ts)
-  t_last, steps_last = time.time(), int(ts.env_steps)
-  while int(ts.env_steps) < cfg.num_timesteps:
-    ts, rs, metrics = ppo.training_step(ts, rs)
-    metrics = tracker({k: float(v) for k, v in jax.device_get(metrics).items()})
-    steps = int(ts.env_steps)
-    now = time.time()
-    # Training throughput only: the time spent in evaluations is not counted.
-    metrics["steps_per_second"] = (steps - steps_last) / max(now - t_last, 1e-9)
-    metrics["env_steps"] = steps
-    metrics["update"] = int(ts.update_steps)
-    metrics.update(pending_eval)
-    pending_eval = {}
-    if marks and steps >= marks[0]:  # the last mark is num_timesteps: the final update evaluates
-      marks = [m for m in marks if m > steps]
-      metrics.update(evaluate(ts))
-    t_last, steps_last = time.time(), steps
-    history.append(metrics)
-    if progress_fn is not None:
-      progress_fn(steps, metrics)
-    if checkpoint_fn is not None and int(ts.update_steps) % cfg.checkpoint_every == 0:
-      checkpoint_fn(ts)
-      last_saved = int(ts.update_steps)
-  if checkpoint_fn is not None and int(ts.update_steps) != last_saved:
-    checkpoint_fn(ts)
-  return TrainResult(ts, ppo, history)
-
-
-def make_policy(ppo: PPO, ts: TrainingState, deterministic: bool = True):
-  """`(carry, obs dict, key) -> (carry, action)` for B envs from a training state."""
-  nets = ppo.networks
-
-  def policy(carry, obs, key=None):
-    x = networks_lib.normalize(ts.normalizer["state"], obs["state"], nets.config.obs_clip)
-    carry, mean, log_std = nets.actor.apply(ts.params["policy"], carry, x)
-    if deterministic:
-      return carry, mean
-    return carry, mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
-
-  return policy

@@ -4,8 +4,10 @@
         [--episodes N] [--seed S] [--json] [--video out.mp4]
 
 DIR is a `train.run` output directory (or its `export/`), as written by
-`train.networks.export_policy`. Each episode mirrors one `train.env.BipedEnv` episode, step for
-step, with `mujoco.mj_step` in place of `mjx.step`:
+`train.export.export_policy`. Each episode is one `train.envs.biped.BipedEnv` episode, step for
+step: the env's own control tick (`train.envs.tick`: keys, commands, noise, planner, base and
+oracle WBC, rewards, termination, observation) runs jitted, and only the physics and the dynamics
+are C MuJoCo's (`mujoco.mj_step` in place of `mjx.step`):
 
 * physics at 1 kHz on the *true* model M′: a copy of the C `MjModel` carrying the sampled
   `ModelParams` (masses, inertias, joint friction and damping, floor friction);
@@ -13,14 +15,13 @@ step, with `mujoco.mj_step` in place of `mjx.step`:
   held for the 5 substeps;
 * the base torque τ_b,t+1 from the noisy state seen Δt_delay substeps before the tick, on the
   *nominal* model (`wbc_jax.dynamics.from_mujoco`, then the env's own jitted planner and WBC);
-* the random streams of the env: the same key splits, in the same order, through the env's own
-  sampling functions (`train.randomize.sample_params`, `sample_step`, `noisy_state`,
-  `BipedEnv._sample_command`). Episode i of seed s uses key i of
+* the random streams of the env, through the same tick functions (`Tick.first_clock`,
+  `next_clock`, `observe`) and `train.envs.randomize.sample_params`. Episode i of seed s uses key i of
   `jax.random.split(jax.random.PRNGKey(s), episodes)`, as `train.evaluate` does.
 
 The C and MJX physics differ slightly, so trajectories drift apart; the statistics (success
 rate, tracking) are what agree. One episode prints the walking CLI's JSON
-(`wbc_jax.walk.summarize`); several print the evaluation's success rate and tracking.
+(`wbc_jax.walking.summarize`); several print the evaluation's success rate and tracking.
 """
 
 from __future__ import annotations
@@ -32,7 +33,6 @@ import json
 import os
 import sys
 import time
-import types
 from typing import Any, Callable, List, Optional
 
 import jax
@@ -40,10 +40,12 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from train import env as env_lib
-from train import randomize as R
-from wbc_jax import dynamics as D
-from wbc_jax import walk as W
+from train import export as export_lib
+from train.envs import biped
+from train.envs import randomize
+from wbc_jax import dynamics
+from wbc_jax import render
+from wbc_jax import walking
 
 SCRIPTED = ("base", "oracle")
 
@@ -98,9 +100,9 @@ def load_policy(spec: str) -> Policy:
   if missing:
     raise ReplayError(f"--policy {spec!r}: no exported policy there (missing "
                       f"{', '.join(missing)}; train.run writes them to DIR/export/)")
-  from train import networks  # flax, only for learned policies
+  from train import export as export_lib  # flax, only for learned policies
   try:
-    exported = networks.load_exported(d)
+    exported = export_lib.load_exported(d)
     carry = exported.init_carry()
     n = int(exported.config["observation_size"])
     nu = int(exported.config["action_size"])
@@ -143,49 +145,87 @@ class Episode:
   reason: Optional[str] = None
 
 
-def policy_env_options(policy: Policy) -> dict:
-  """`BipedEnv` options a policy needs: for an export, the base controller it was trained on
-  (`train.env.export_settings`); none for a scripted policy.
+def policy_env_config(policy: Policy, beta: float, seconds: float, **fields) -> biped.EnvConfig:
+  """The `EnvConfig` a policy runs in: for an export, the base controller it was trained on
+  (`train.export.export_settings`), then `fields`.
 
   Raises:
     ReplayError: the export's recorded env settings are malformed.
   """
-  if policy.name != "learned":
-    return {}
-  try:
-    return env_lib.export_settings(policy.config)
-  except ValueError as e:
-    raise ReplayError(f"the exported policy: {e}") from None
+  settings = {}
+  if policy.name == "learned":
+    try:
+      settings = export_lib.export_settings(policy.config)
+    except ValueError as e:
+      raise ReplayError(f"the exported policy: {e}") from None
+  return biped.EnvConfig(**{**settings, **fields, "beta": float(beta),
+                            "episode_seconds": float(seconds)})
+
+
+def c_physics(m: mujoco.MjModel, d: mujoco.MjData, n_before: int):
+  """`SUBSTEPS` C MuJoCo steps holding `d.ctrl`, in place: (q_obs, v_obs, finite), the state
+  after substep `n_before` (the base policy's observation) and whether the state stayed sound
+  (C MuJoCo resets a diverging state to qpos0 with a warning, where MJX gives NaNs)."""
+  bad_before = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
+  q_obs, v_obs = d.qpos.copy(), d.qvel.copy()
+  for i in range(biped.SUBSTEPS):
+    mujoco.mj_step(m, d)
+    if i + 1 == n_before:
+      q_obs, v_obs = d.qpos.copy(), d.qvel.copy()
+  finite = (d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number == bad_before
+            and np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel)))
+  return q_obs, v_obs, np.bool_(finite)
 
 
 class Replay:
   """`BipedEnv` episodes in C MuJoCo, for a scripted or exported policy.
 
+  The env's own control tick (`BipedEnv.tick`, `train.envs.tick`) runs every step, jitted; only
+  the physics (`physics`, by default `c_physics`) and the dynamics (`wbc_jax.dynamics.
+  from_mujoco`) are C MuJoCo's.
+
   Args:
-    robot: a `robots.names()` entry with a registered `BipedEnv`.
+    robot: a `train.envs.BIPEDS` entry.
     policy: a `Policy` (see `load_policy`).
-    beta: randomization level (Table I).
-    seconds: episode length (s).
-    env_overrides: further `BipedEnv` options (`EnvConfig` fields, `randomization=`).
+    config: the env's `EnvConfig` (e.g. `policy_env_config(policy, beta, seconds)`).
+    physics: `(model, data, n_before) -> (q_obs, v_obs, finite)`, stepping `data` in place.
   """
 
-  def __init__(self, robot: str, policy: Policy, beta: float = 1.0, seconds: float = 5.0,
-               **env_overrides):
+  def __init__(self, robot: str, policy: Policy, config: biped.EnvConfig = biped.EnvConfig(),
+               physics: Callable = c_physics):
     self.policy = policy
-    self.env = env = env_lib.BipedEnv(robot, residual=policy.residual, beta=beta,
-                                      episode_seconds=seconds, **env_overrides)
+    self.env = env = biped.BipedEnv(robot, config, residual=policy.residual)
     self._check_sizes(policy)
+    self.physics = physics
     self.nominal = env.mj_model
     self._nominal_data = mujoco.MjData(self.nominal)
     self._spec = env.walker.spec
-    self._tau_max = np.asarray(env.action_scale, np.float32)
-    self._home = np.asarray(env._home, np.float64)  # the env's float32 home posture
     self._n_steps = env.config.episode_length
+    tick = env.tick
     with_oracle = policy.name == "oracle"
-    self._reset_head = jax.jit(self._reset_head_fn)
-    self._step_head = jax.jit(self._step_head_fn)
+
+    def first(key):
+      k_model, clock = tick.first_clock(key)
+      params = (randomize.sample_params(env.mjx_model, k_model, env.randomization)
+                if env.config.randomize_model else randomize.nominal_params(env.mjx_model))
+      qvel = jnp.zeros((env.mjx_model.nv,), env.home_qpos.dtype)
+      return params, clock, tick.observe(clock.k_noise, env.home_qpos, qvel)
+
+    def begin(info, action):
+      tau = tick.torque(action, info["base_torque"], policy.residual)
+      return tau, info["alpha"] * tau, tick.next_clock(info)
+
+    def finish(clock, planner, dyn_true, dyn_base, mu, qpos, qvel, qpos_n, qvel_n, tau,
+               tau_prev, oracle_prev, finite):
+      with jax.default_matmul_precision("highest"):
+        return tick(clock, planner, dyn_true, dyn_base, mu, qpos, qvel, qpos_n, qvel_n, tau,
+                    tau_prev, oracle_prev, finite, with_oracle=with_oracle)
+
+    self._first = jax.jit(first)
+    self._begin = jax.jit(begin)
+    self._observe = jax.jit(tick.observe)
     self._init_planner = jax.jit(env.walker.init)
-    self._tick = jax.jit(lambda *a: self._tick_fn(*a, with_oracle=with_oracle))
+    self._tick = jax.jit(finish)
 
   @property
   def episode_length(self) -> int:
@@ -217,89 +257,8 @@ class Replay:
     other._nominal_data = mujoco.MjData(self.nominal)
     return other
 
-  # Jitted pieces: the env's own functions, key for key -------------------------------------
-  def _reset_head_fn(self, key):
-    """`BipedEnv._reset` up to the dynamics: (params, command, k_step, rng, qpos_n, qvel_n)."""
-    env = self.env
-    k_model, k_cmd, k_noise, k_step, rng = jax.random.split(key, 5)
-    params = (R.sample_params(env.mjx_model, k_model, env.randomization)
-              if env.config.randomize_model else R.nominal_params(env.mjx_model))
-    command = env._sample_command(k_cmd)
-    qvel = jnp.zeros((env.mjx_model.nv,), env._home.dtype)
-    qpos_n, qvel_n = R.noisy_state(k_noise, env._home, qvel, env.randomization)
-    return params, command, k_step, rng, qpos_n, qvel_n
-
-  def _step_head_fn(self, rng, q_obs, v_obs, t, command):
-    """`BipedEnv._step`'s key split and `_finish`'s clock, command and noise.
-
-    Args:
-      rng: the episode's key after the last tick.
-      q_obs, v_obs: (nq,), (nv,) the true state Δt_delay substeps before this tick.
-      t: () time of the last tick (s, float32 as in the env).
-      command: (3,) the command in effect.
-
-    Returns:
-      (rng, k_step, t, command, qpos_n (nq,), qvel_n (nv,)) at this tick.
-    """
-    env = self.env
-    rng, k_noise, k_step, k_cmd = jax.random.split(rng, 4)
-    t = t + env_lib.CTRL_DT
-    period = int(round(env.config.command_period / env_lib.CTRL_DT))
-    tick = jnp.round(t / env_lib.CTRL_DT).astype(jnp.int32)
-    command = jnp.where(tick % period == 0, env._sample_command(k_cmd), command)
-    qpos_n, qvel_n = R.noisy_state(k_noise, q_obs, v_obs, env.randomization)
-    return rng, k_step, t, command, qpos_n, qvel_n
-
-  def _tick_fn(self, planner, dyn_true, dyn_base, command, t, k_step, mu, qpos_n, qvel_n, qpos,
-               qvel, tau, tau_prev, oracle_prev, finite, with_oracle):
-    """`BipedEnv._finish` from the planner on: references, τ_b, α, delay, τ*, errors, obs.
-
-    Args:
-      planner: `mjx_dcm.PlannerState` after the last tick.
-      dyn_true: `Dynamics` of the true model M′ at the true state (`from_mujoco`).
-      dyn_base: `Dynamics` of the nominal model at the noisy, delayed state.
-      command: (3,) command; t: () time of this tick (s); k_step: key of α and Δt_delay.
-      mu: (npair,) true floor friction (the oracle's); qpos_n, qvel_n: (nq,), (nv,) noisy state.
-      qpos, qvel: (nq,), (nv,) true state; tau, tau_prev: (nu,) torques applied in this step and
-        the one before; oracle_prev: (nu,) τ* of the last tick; finite: () bool, the C state is
-        sound.
-      with_oracle: also solve the oracle's QP (static).
-
-    Returns:
-      A dict of jax arrays: planner, base_torque, oracle_torque (zeros without the oracle),
-      alpha, delay, obs (obs_size,) = the actor's obs["state"], terminated, dcm_error (),
-      foot_error (2,), return_no_torque (), fallback (of the QP whose torque is applied next),
-      planner_command (3,).
-    """
-    env = self.env
-    with jax.default_matmul_precision("highest"):
-      planner, refs = env.walker.plan(planner, dyn_true, command, t)
-      tau_b, diag_b = env._controller(dyn_base, refs, None)
-      alpha, delay = R.sample_step(k_step, env.randomization)
-      if with_oracle:
-        tau_o, diag_o = env._controller(dyn_true, refs, mu)
-        tau_star = jnp.clip(tau_o / alpha, -env._tau_max, env._tau_max)
-        fallback = diag_o.fallback
-      else:
-        tau_star, fallback = jnp.zeros_like(tau_b), diag_b.fallback
-      e_dcm_b, e_foot_b, _ = env._errors(dyn_base, refs)
-      e_dcm, e_foot, e_rot = env._errors(dyn_true, refs)
-      terminated = env_lib.termination(env.config, e_dcm, qpos[2], finite, env._fall_z)
-      terms = env_lib.reward_terms(env.rewards, e_dcm, e_foot, e_rot, tau, oracle_prev, tau_prev,
-                                   terminated)
-      terms = jax.tree.map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), terms)
-      data = types.SimpleNamespace(qpos=qpos, qvel=qvel)
-      obs = env._obs(qpos_n, qvel_n, tau_b, tau, e_dcm_b, e_foot_b, data, tau_star, e_dcm, e_foot)
-    return {
-        "planner": planner, "base_torque": tau_b, "oracle_torque": tau_star, "alpha": alpha,
-        "delay": delay, "obs": obs["state"], "terminated": terminated,
-        "dcm_error": jnp.linalg.norm(e_dcm), "foot_error": jnp.linalg.norm(e_foot, axis=-1),
-        "return_no_torque": sum(terms.values()) - terms["torque"], "fallback": fallback,
-        "planner_command": planner.command,
-    }
-
   # Host side -------------------------------------------------------------------------------
-  def true_model(self, params: R.ModelParams) -> mujoco.MjModel:
+  def true_model(self, params: randomize.ModelParams) -> mujoco.MjModel:
     """A copy of the nominal C model with the sampled fields of `params` (as `apply_params`).
 
     Like `apply_params` on MJX, only the fields change: constants derived from them at compile
@@ -314,39 +273,31 @@ class Replay:
     m.pair_friction[:] = p.pair_friction
     return m
 
-  def _dynamics(self, m, d) -> D.Dynamics:
-    D.forward_mujoco(m, d)
-    return D.from_mujoco(m, d, self._spec)
+  def _dynamics(self, m, d) -> dynamics.Dynamics:
+    dynamics.forward_mujoco(m, d)
+    return dynamics.from_mujoco(m, d, self._spec)
 
-  def _base_dynamics(self, qpos_n, qvel_n) -> D.Dynamics:
+  def _base_dynamics(self, qpos_n, qvel_n) -> dynamics.Dynamics:
     """The base policy's belief: the nominal model at the noisy state."""
     d = self._nominal_data
     d.qpos[:], d.qvel[:] = np.asarray(qpos_n), np.asarray(qvel_n)
     return self._dynamics(self.nominal, d)
 
-  def _apply_tick(self, ep: Episode, out: dict, rng, command, t, mu):
-    ep.info.update(rng=rng, command=command, time=t, mu=mu, planner=out["planner"],
-                   base_torque=out["base_torque"], oracle_torque=out["oracle_torque"],
-                   alpha=out["alpha"], delay=out["delay"], fallback=out["fallback"])
-    ep.obs = out["obs"]
-
   def reset(self, key: jax.Array) -> Episode:
     """`BipedEnv.reset(key)` in C MuJoCo: the true model, the home state and the first tick."""
     env = self.env
-    params, command, k_step, rng, qpos_n, qvel_n = self._reset_head(key)
+    params, clock, (qpos_n, qvel_n) = self._first(key)
     m = self.true_model(params)
     d = mujoco.MjData(m)
-    d.qpos[:] = self._home
+    d.qpos[:] = np.asarray(env.home_qpos, np.float64)  # the env's float32 home posture
     dyn_true = self._dynamics(m, d)
     planner = self._init_planner(dyn_true, 0.0)
     dyn_base = self._base_dynamics(qpos_n, qvel_n)
     zeros = jnp.zeros((env.action_size,), jnp.float32)
     mu = params.pair_friction[:, 0]
-    t = jnp.zeros((), jnp.float32)
-    out = self._tick(planner, dyn_true, dyn_base, command, t, k_step, mu, qpos_n, qvel_n,
-                     d.qpos, d.qvel, zeros, zeros, zeros, np.bool_(True))
-    ep = Episode(model=m, data=d, info={"last_torque": zeros}, obs=out["obs"])
-    self._apply_tick(ep, out, rng, command, t, mu)
+    out = self._tick(clock, planner, dyn_true, dyn_base, mu, d.qpos, d.qvel, qpos_n, qvel_n,
+                     zeros, zeros, zeros, np.bool_(True))
+    ep = Episode(model=m, data=d, info={"mu": mu, **out.info(clock, zeros)}, obs=out.obs["state"])
     if self.policy.name == "learned":
       ep.carry = self.policy.init_carry()
     return ep
@@ -374,44 +325,33 @@ class Replay:
     """
     info = ep.info
     a = self.action(ep) if action is None else np.asarray(action, np.float32)
-    a = np.where(np.isfinite(a), a, 0.0).astype(np.float32)
-    tau = a + np.asarray(info["base_torque"]) if self.policy.residual else a
-    tau = np.clip(tau, -self._tau_max, self._tau_max)
+    tau, ctrl, clock = self._begin({k: v for k, v in info.items() if k != "mu"}, jnp.asarray(a))
     m, d = ep.model, ep.data
-    d.ctrl[:] = np.float32(info["alpha"]) * tau  # float32, as in the env
-    n_before = env_lib.SUBSTEPS - int(info["delay"])
-    bad_before = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
-    q_obs, v_obs = d.qpos.copy(), d.qvel.copy()
-    for i in range(env_lib.SUBSTEPS):
-      mujoco.mj_step(m, d)
-      if i + 1 == n_before:
-        q_obs, v_obs = d.qpos.copy(), d.qvel.copy()
-    # C MuJoCo resets a diverging state to qpos0 (with a warning); the env sees NaNs instead.
-    finite = np.bool_(d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number == bad_before
-                      and np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel)))
-    rng, k_step, t, command, qpos_n, qvel_n = self._step_head(info["rng"], q_obs, v_obs,
-                                                              info["time"], info["command"])
+    d.ctrl[:] = np.asarray(ctrl)  # float32, as in the env
+    q_obs, v_obs, finite = self.physics(m, d, biped.SUBSTEPS - int(info["delay"]))
+    qpos_n, qvel_n = self._observe(clock.k_noise, q_obs, v_obs)
     dyn_true = self._dynamics(m, d)
     dyn_base = self._base_dynamics(qpos_n, qvel_n)
-    out = self._tick(info["planner"], dyn_true, dyn_base, command, t, k_step, info["mu"], qpos_n,
-                     qvel_n, d.qpos, d.qvel, jnp.asarray(tau), info["last_torque"],
-                     info["oracle_torque"], finite)
+    fallback = info["fallback_oracle" if self.policy.name == "oracle" else "fallback_base"]
+    out = self._tick(clock, info["planner"], dyn_true, dyn_base, info["mu"], d.qpos, d.qvel,
+                     qpos_n, qvel_n, tau, info["last_torque"], info["oracle_torque"], finite)
+    tau_np = np.asarray(tau)
     row = {
-        "time": float(t), "dcm_error": float(out["dcm_error"]),
-        "foot_error": np.asarray(out["foot_error"]), "base_pos": d.qpos[:3].copy(),
-        "base_yaw": float(W._yaw_of_quat(d.qpos[3:7])),
-        "command": np.asarray(out["planner_command"]), "fallback": bool(info["fallback"]),
-        "saturation": float(np.mean(np.abs(tau) >= 0.999 * self._tau_max)),
-        "return_no_torque": float(out["return_no_torque"]),
-        "terminated": bool(out["terminated"]),
+        "time": float(clock.t), "dcm_error": float(out.metrics["dcm_error"]),
+        "foot_error": np.asarray(out.foot_error), "base_pos": d.qpos[:3].copy(),
+        "base_yaw": float(walking.yaw_of_quat(d.qpos[3:7])),
+        "command": np.asarray(out.planner.command), "fallback": bool(fallback),
+        "saturation": float(np.mean(np.abs(tau_np) >= 0.999 * np.asarray(self.env.action_scale))),
+        "return_no_torque": float(out.metrics["return_no_torque"]),
+        "terminated": bool(out.terminated),
     }
-    self._apply_tick(ep, out, rng, command, t, info["mu"])
-    ep.info["last_torque"] = jnp.asarray(tau)
+    ep.info = {"mu": info["mu"], **out.info(clock, tau)}
+    ep.obs = out.obs["state"]
     ep.steps += 1
     if row["terminated"]:
       ep.done = True
       ep.reason = ("nonfinite" if not finite else
-                   "fall" if d.qpos[2] < self.env._fall_z else "dcm")
+                   "fall" if d.qpos[2] < self.env.tick.fall_height else "dcm")
     return row
 
   def run(self, key: jax.Array, max_steps: Optional[int] = None, frames: Optional[list] = None,
@@ -423,21 +363,21 @@ class Replay:
     """
     ep = self.reset(key)
     rows = []
-    renderer = W._renderer(self.nominal) if frames is not None else None
-    every = max(1, int(round(1 / (fps * env_lib.CTRL_DT))))
+    renderer = render.renderer(self.nominal) if frames is not None else None
+    every = max(1, int(round(1 / (fps * biped.CTRL_DT))))
     for k in range(self._n_steps if max_steps is None else max_steps):
       rows.append(self.step(ep))
       if renderer is not None and k % every == 0:
-        frames.append(W._frame(renderer, ep.model, ep.data))
+        frames.append(render.frame(renderer, ep.model, ep.data))
       if ep.done:
         break
     return rows, ep
 
 
-def to_log(rows: List[dict]) -> W.Log:
+def to_log(rows: List[dict]) -> walking.Log:
   """Rows of `Replay.step` as the walking CLI's `Log`."""
   col = lambda k: np.asarray([r[k] for r in rows])
-  return W.Log(time=col("time"), dcm_error=col("dcm_error"), foot_error=col("foot_error"),
+  return walking.Log(time=col("time"), dcm_error=col("dcm_error"), foot_error=col("foot_error"),
                base_pos=col("base_pos"), base_yaw=col("base_yaw"), command=col("command"),
                fallback=col("fallback"), saturation=col("saturation"))
 
@@ -454,7 +394,7 @@ def _check_video_writer():
 
 
 def replay(robot: str, policy: str = "base", beta: float = 1.0, seconds: float = 5.0,
-           episodes: int = 1, seed: int = 0, video: Optional[str] = None, **env_overrides) -> dict:
+           episodes: int = 1, seed: int = 0, video: Optional[str] = None, **env_fields) -> dict:
   """Replays `episodes` episodes of seed `seed`, as `train.evaluate` draws them.
 
   Returns:
@@ -471,8 +411,8 @@ def replay(robot: str, policy: str = "base", beta: float = 1.0, seconds: float =
     raise ReplayError(f"the exported policy was trained on {exported_robot!r}, not {robot!r}")
   if video:
     _check_video_writer()
-  env_overrides = {**policy_env_options(pol), **env_overrides}
-  rep = Replay(robot, pol, beta, seconds, **env_overrides)  # unknown robot: ValueError
+  config = policy_env_config(pol, beta, seconds, **env_fields)
+  rep = Replay(robot, pol, config)  # unknown robot: ValueError
   keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
   t0 = time.perf_counter()
   logs = []
@@ -487,7 +427,7 @@ def replay(robot: str, policy: str = "base", beta: float = 1.0, seconds: float =
   name = policy if pol.name != "learned" else "learned"
   if episodes == 1:
     rows, ep = logs[0]
-    out = W.summarize(to_log(rows), ep.done, ep.steps * rep.env.dt, seconds)
+    out = walking.summarize(to_log(rows), ep.done, ep.steps * rep.env.dt, seconds)
     out.update(termination=ep.reason, return_no_torque=round(sum(r["return_no_torque"]
                                                                  for r in rows), 3))
   else:
@@ -505,7 +445,7 @@ def replay(robot: str, policy: str = "base", beta: float = 1.0, seconds: float =
   out.update(robot=robot, policy=name, backend="mujoco", beta=beta, episodes=episodes, seed=seed,
              seconds=seconds, wall_time_s=round(wall, 2))
   if video:
-    W._write_video(video, frames)
+    render.write_video(video, frames)
     out["video"] = video
   return out
 

@@ -8,19 +8,26 @@ Writes into DIR:
   metrics.jsonl       one JSON object per update
   tb/                 TensorBoard scalars (tensorboardX)
   checkpoints/<step>/ orbax checkpoints every `checkpoint_every` updates and at the end
-  export/             params.msgpack + config.json for `train.networks.load_exported`
+  export/             params.msgpack + config.json for `train.export.load_exported`
   exports/<step>/     the same for the policy of every checkpoint (for `train.evaluate
                       --checkpoint DIR/exports/<step>`, e.g. to evaluate the learning curve)
 
-`--set` takes any config field, dotted for nested ones: `--set unroll_length=16
---set network.lstm_sizes=64,64 --set env_kwargs.beta=0.5`. With `--resume` the saved config is the
-base and the flags given on this command line override it (typically a larger --num-timesteps).
+`--set` takes any config field, dotted for nested ones (`train.config`): PPO's, the network's, the
+env's, and through the env the rewards', the randomization's, the planner's and the WBC's:
+`--set unroll_length=16 --set network.lstm_sizes=64,64 --set env.beta=0.5
+--set env.wbc_overrides.k_xi=1 --set env.rewards.dcm=20,10`. An unknown key or a bad value is an
+error before anything compiles. The defaults are the env's on this backend (`train.params`: a few
+envs on a CPU, thousands on a GPU). With `--resume` the saved config is the base and the flags
+given on this command line override it (typically a larger --num-timesteps).
+
+JAX's persistent compilation cache is on by default (`--compile-cache`, a user-level folder): a
+second run of the same configuration loads its compiled programs instead of compiling them.
 
 Several GPUs (docs/multi_gpu.md): `--devices all` (or N) splits the --num-envs envs over that many
 local devices and averages the gradients; the result is the same as on one device up to float
 rounding. `--devices` is not part of the config: a run may resume on another device count.
 Several hosts: start the same command on every host with `--distributed`, which calls
-`jax.distributed.initialize()` first (`ppo.initialize_distributed`): it reads
+`jax.distributed.initialize()` first (`train.parallel.initialize_distributed`): it reads
 JAX_COORDINATOR_ADDRESS (host:port of process 0), JAX_NUM_PROCESSES and JAX_PROCESS_ID, or
 detects SLURM / Open MPI / Kubernetes clusters. Then
 --num-envs is the global batch over all processes x local devices, and only process 0 writes
@@ -34,20 +41,59 @@ import json
 import math
 import os
 import sys
+import time
 from typing import Any, Dict, List, Optional
 
 import jax
 
 from train import checkpoint
-from train import env as env_lib
+from train import config as config_lib
 from train import envs
-from train import networks as networks_lib
+from train import export as export_lib
+from train import parallel
+from train import params
 from train import ppo as ppo_lib
+from train import trainer
+
+
+DEFAULT_CACHE = os.path.join("~", ".cache", "mjx_dcm", "jax")
+
+
+def compile_cache_dir(flag: Optional[str]) -> Optional[str]:
+  """The persistent compilation cache folder of `--compile-cache` (None: off).
+
+  The flag's folder, else $JAX_COMPILATION_CACHE_DIR, else `DEFAULT_CACHE`; "off" (or "none",
+  "") disables the cache.
+  """
+  value = flag if flag is not None else os.environ.get("JAX_COMPILATION_CACHE_DIR", DEFAULT_CACHE)
+  if value.strip().lower() in ("off", "none", ""):
+    return None
+  return os.path.abspath(os.path.expanduser(value))
+
+
+def enable_compile_cache(path: Optional[str]) -> None:
+  """Points JAX's persistent compilation cache at `path` (None: off) before anything compiles.
+
+  Raises:
+    SystemExit: the folder cannot be created.
+  """
+  if path is None:
+    jax.config.update("jax_enable_compilation_cache", False)
+    return
+  try:
+    os.makedirs(path, exist_ok=True)
+  except OSError as e:
+    raise SystemExit(f"error: --compile-cache {path}: {e.strerror}") from None
+  jax.config.update("jax_enable_compilation_cache", True)
+  jax.config.update("jax_compilation_cache_dir", path)
+  # Cache every program that took a second or more to compile (JAX's default), at any size.
+  jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 
 
 def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
   p = argparse.ArgumentParser(prog="python -m train.run", description=__doc__.split("\n")[0])
-  p.add_argument("--robot", required=True, help="env name for train.envs.make")
+  p.add_argument("--robot", required=True, help="env name for train.envs.make: "
+                 + ", ".join(envs.names()))
   p.add_argument("--method", choices=sorted(ppo_lib.METHODS), default=None,
                  help="preset (default bor)")
   p.add_argument("--num-envs", type=int, default=None)
@@ -60,6 +106,9 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
                  help="override any config field (repeatable)")
   p.add_argument("--devices", default="1", metavar="all|N",
                  help="local devices to train on, data-parallel (default 1)")
+  p.add_argument("--compile-cache", default=None, metavar="DIR|off",
+                 help="JAX's persistent compilation cache (default: $JAX_COMPILATION_CACHE_DIR, "
+                      f"else {DEFAULT_CACHE}); 'off' disables it")
   p.add_argument("--distributed", action="store_true",
                  help="multi-host: call jax.distributed.initialize() first (JAX_COORDINATOR_ADDRESS, "
                       "JAX_NUM_PROCESSES, JAX_PROCESS_ID, or SLURM/MPI auto-detection)")
@@ -70,31 +119,56 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
 
 
 def resolve_config(args: argparse.Namespace) -> ppo_lib.PPOConfig:
-  """Preset (or the saved config on --resume) + named flags + --set overrides."""
-  overrides: Dict[str, Any] = {"robot": args.robot}
+  """Preset (or the saved config on --resume) + named flags + --set overrides.
+
+  Raises:
+    SystemExit: a malformed --set, an unknown key or a bad value (one line).
+  """
+  overrides: Dict[str, Any] = {}
   for flag, key in (("num_envs", "num_envs"), ("num_timesteps", "num_timesteps"),
                     ("seed", "seed")):
     if getattr(args, flag) is not None:
       overrides[key] = getattr(args, flag)
   if args.beta is not None:
-    overrides["env_kwargs.beta"] = args.beta
+    overrides["env.beta"] = args.beta
   for item in args.set:
     key, sep, value = item.partition("=")
     if not sep:
-      raise SystemExit(f"--set expects KEY=VALUE, got {item!r}")
+      raise SystemExit(f"error: --set expects KEY=VALUE, got {item!r}")
     overrides[key.strip()] = value
   saved = os.path.join(args.out, "config.json")
-  if args.resume and os.path.exists(saved):
-    with open(saved) as f:
-      cfg = ppo_lib.config_from_dict(json.load(f))
-    if args.method is not None and args.method != cfg.method:
-      raise SystemExit(f"--method {args.method} differs from the saved run's {cfg.method}")
-    return ppo_lib.with_overrides(cfg, overrides)
-  # The env's recommended settings, then the user's flags on top.
-  return ppo_lib.make_config(args.method or "bor", **{**envs.ppo_defaults(args.robot), **overrides})
+  try:
+    if args.resume and os.path.exists(saved):
+      with open(saved) as f:
+        cfg = ppo_lib.config_from_dict(json.load(f))
+      if args.method is not None and args.method != cfg.method:
+        raise SystemExit(f"error: --method {args.method} differs from the saved run's "
+                         f"{cfg.method}")
+      if args.robot != cfg.robot:
+        raise SystemExit(f"error: --robot {args.robot} differs from the saved run's {cfg.robot}")
+      return config_lib.override(cfg, overrides)
+    return default_config(args.robot, args.method or "bor", overrides)
+  except config_lib.ConfigError as e:
+    raise SystemExit(f"error: {e}") from None
+
+
+def default_config(robot: str, method: str, overrides: Dict[str, Any]) -> ppo_lib.PPOConfig:
+  """The preset of `method`, the env's recommended settings on this JAX backend (a GPU trains
+  thousands of envs, a CPU a few; `train.params`), then `overrides` (dotted keys, strings
+  parsed) on top.
+
+  Raises:
+    config.ConfigError: an unknown env, key or a bad value.
+  """
+  defaults = params.ppo_defaults(robot, jax.default_backend())
+  return ppo_lib.make_config(method, robot, **{**defaults, **overrides})
 
 
 def _format(m: Dict[str, float]) -> str:
+  if "update" not in m:  # an evaluation that finished after its step's update was logged
+    return (f"eval@{m['eval/env_steps']:,}: success {m['eval/success']:.2f}, return "
+            f"{m['eval/return']:.1f} (compiled in the background in "
+            f"{m['time/first_eval_compile_s']:.0f} s)")
   return (f"update {m['update']:5d} | steps {m['env_steps']:>11,d} | "
           f"{m['steps_per_second']:>9,.0f} steps/s | return {m['episode/return']:8.3f} | "
           f"success {m['episode/success']:5.2f} | loss {m['loss/total']:8.4f} "
@@ -115,14 +189,16 @@ def _truncate_metrics(path: str, max_step: int) -> None:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
+  t_start = time.perf_counter()
   args = parse_args(argv)
+  enable_compile_cache(compile_cache_dir(args.compile_cache))
   if args.distributed:
     # Must precede any use of a device; coordinator and rank come from the environment.
-    ppo_lib.initialize_distributed()
+    parallel.initialize_distributed()
   is_main = jax.process_index() == 0
   cfg = resolve_config(args)
   try:
-    devices = ppo_lib.resolve_devices(args.devices)
+    devices = parallel.resolve_devices(args.devices)
   except ValueError as e:
     raise SystemExit(f"error: {e}") from None
   os.makedirs(args.out, exist_ok=True)
@@ -132,9 +208,11 @@ def main(argv: Optional[List[str]] = None) -> int:
       json.dump(config_dict, f, indent=2)
 
   try:
-    env = envs.make(cfg.robot, residual=cfg.residual, **cfg.env_kwargs)
+    env = envs.make(cfg.robot, cfg.env, residual=cfg.residual)
   except KeyError as e:
     raise SystemExit(f"error: {e.args[0]}") from None
+  except ValueError as e:  # e.g. a robot or controller setting that the robot rejects
+    raise SystemExit(f"error: {e}") from None
   try:
     ppo = ppo_lib.make_ppo(env, cfg, devices)
   except ValueError as e:
@@ -156,9 +234,14 @@ def main(argv: Optional[List[str]] = None) -> int:
   writer = SummaryWriter(os.path.join(args.out, "tb")) if is_main else None
   metrics_file = open(metrics_path, "a") if is_main else None
 
+  first_update = int(initial_state.update_steps) + 1 if initial_state is not None else 1
+
   def progress(step: int, metrics: Dict[str, float]) -> None:
     if not is_main:
       return
+    if metrics.get("update") == first_update:
+      print(f"first update after {time.perf_counter() - t_start:.1f} s (compiling "
+            f"{metrics['time/compile_s']:.1f} s)", flush=True)
     print(_format(metrics), flush=True)
     # NaN (no episode finished yet) is written as null, keeping each line strict JSON.
     finite = {k: (v if math.isfinite(v) else None) for k, v in metrics.items()}
@@ -169,12 +252,12 @@ def main(argv: Optional[List[str]] = None) -> int:
         writer.add_scalar(k, v, step)
 
   def export(ts, directory: str) -> None:
-    networks_lib.export_policy(
+    export_lib.export_policy(
         directory, ppo.networks, ts.params["policy"], ts.normalizer["state"],
         cfg.normalize_observations,
         extra_config={"robot": cfg.robot, "method": cfg.method, "residual": cfg.residual,
                       "env_steps": int(ts.env_steps),
-                      "env": env_lib.policy_settings(getattr(env, "unwrapped", env))})
+                      "env": export_lib.policy_settings(getattr(env, "unwrapped", env))})
 
   def save(ts) -> None:
     checkpoint.save(args.out, ts, config_dict)
@@ -188,7 +271,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     print(f"training {cfg.robot} with {cfg.method}: {cfg.num_envs} envs x {cfg.unroll_length} "
           f"steps per update, to {cfg.num_timesteps:,} steps{where}", flush=True)
   try:
-    result = ppo_lib.train(env, cfg, initial_state=initial_state, progress_fn=progress,
+    result = trainer.train(env, cfg, initial_state=initial_state, progress_fn=progress,
                            checkpoint_fn=save, ppo=ppo)
   finally:
     if is_main:

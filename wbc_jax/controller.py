@@ -177,7 +177,8 @@ class Diagnostics(NamedTuple):
   saturation: jax.Array  # () share of joints at their torque limit
 
 
-def _rotz(yaw):
+def rotz(yaw):
+  """Rotation matrix (3, 3) of `yaw` (rad) about the world z axis."""
   c, s = jnp.cos(yaw), jnp.sin(yaw)
   z, o = jnp.zeros_like(yaw), jnp.ones_like(yaw)
   return jnp.stack([jnp.stack([c, -s, z]), jnp.stack([s, c, z]), jnp.stack([z, z, o])])
@@ -298,7 +299,7 @@ def build_qp(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
     a_swing = (ref.foot_acc[f] + kp(cfg.foot_omega) * (ref.foot_pos[f] - p)
                + kd(cfg.foot_omega) * (ref.foot_vel[f] - v))
     w_ref = jnp.array([0.0, 0.0, 1.0], dtype) * ref.foot_yaw_rate[f]
-    e_rot = rotation_error(_rotz(ref.foot_yaw[f]), dyn.foot_rot[f])
+    e_rot = rotation_error(rotz(ref.foot_yaw[f]), dyn.foot_rot[f])
     al_swing = kp(cfg.foot_rot_omega) * e_rot + kd(cfg.foot_rot_omega) * (w_ref - w)
     a_lin = s * (-cfg.stance_damping * v) + (1.0 - s) * a_swing
     a_ang = s * (-cfg.stance_damping * w) + (1.0 - s) * al_swing
@@ -316,7 +317,7 @@ def build_qp(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
 
   # Torso upright, facing the feet's mean yaw.
   yaw = jnp.arctan2(jnp.sum(jnp.sin(ref.foot_yaw)), jnp.sum(jnp.cos(ref.foot_yaw)))
-  e_torso = rotation_error(_rotz(yaw), dyn.torso_rot)
+  e_torso = rotation_error(rotz(yaw), dyn.torso_rot)
   a_torso = kp(cfg.torso_omega) * e_torso - kd(cfg.torso_omega) * dyn.torso_angvel
   objectives.append(qplib.least_squares(rows(dyn.J_torso_rot), a_torso - dyn.Jdot_qdot_torso,
                                         cfg.w_torso))

@@ -37,7 +37,7 @@ staying in registers/shared memory:
 * every linear solve is then a matrix-vector product written as broadcast-multiply-sum;
 * the matrix-matrix products per step (Gᵀ diag(w) G, A H⁻¹, (A H⁻¹) Aᵀ) go through an injectable
   `dot` (`jnp.dot` at HIGHEST precision in the XLA path, Pallas' Triton `dot` with TF32 off in the
-  kernel, or optionally 3xTF32 on tensor cores).
+  kernel).
 
 Triton wants power-of-two block shapes (and every `dot` operand dimension ≥ 16), so the QP is
 zero-padded, and cut into power-of-two tiles: with `tiling="split"` (default) the n variables are
@@ -49,10 +49,10 @@ diagonal and zero q, A and G columns, so they stay at 0; padded inequality rows 
 to s = 1, z = 0 with zero steps and do not enter μ, σ or the step length; padded equality rows
 (0 = 0) get 1 on the diagonal of F, so their multiplier is exactly 0.
 
-Entry points: `solve_tiled` (one tiled QP; the function the kernel runs), `solve_padded` (the same
-with one tile each), `solve` (one unpadded QP, XLA; `vmap` it), `solve_pallas` (one unpadded QP
-through a grid-less `pallas_call`; `vmap` adds the grid) and `solve_batched` (a batch, backend
-"jax" or "pallas"). `benchmarks/dense_ip_sass.py` measures the kernel's static cost without a GPU.
+Entry points: `solve_tiled` (one tiled QP; the function the kernel runs), `solve` (one unpadded
+QP, XLA; `vmap` it), `solve_pallas` (one unpadded QP through a grid-less `pallas_call`; `vmap` adds
+the grid) and `solve_batched` (a batch, backend "jax" or "pallas"). `benchmarks/dense_ip_sass.py`
+measures the kernel's static cost without a GPU.
 """
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ NUM_WARPS = 4  # Triton warps per program (one QP); see benchmarks/dense_ip_sass
 
 
 class Result(NamedTuple):
-  """Primal-dual iterate after the last step (unpadded unless returned by `solve_padded`)."""
+  """Primal-dual iterate after the last step (unpadded, except `solve_tiled`'s padded tiles)."""
 
   x: jax.Array  # (..., n)
   s: jax.Array  # (..., p) slacks of G x ≤ h
@@ -87,11 +87,6 @@ def _next_pow2(k: int, minimum: int = 16) -> int:
   return size
 
 
-def padded_sizes(n: int, m: int, p: int) -> tuple[int, int, int]:
-  """(N, M, P): power-of-two sizes ≥ 16 for n variables, m equalities and p inequalities."""
-  return _next_pow2(n), _next_pow2(m, M_PAD), _next_pow2(p)
-
-
 def xla_dot(a: jax.Array, b: jax.Array) -> jax.Array:
   """Matrix product in full float32 (no TF32/bf16 passes): the XLA path's `dot`."""
   return jnp.dot(a, b, precision=lax.Precision.HIGHEST)
@@ -101,46 +96,6 @@ def pallas_dot(a: jax.Array, b: jax.Array) -> jax.Array:
   """Matrix product inside a Pallas Triton kernel, IEEE float32 (TF32 off)."""
   from jax.experimental.pallas import triton as plt
   return plt.dot(a, b, allow_tf32=False)
-
-
-def pallas_dot_tf32x3(a: jax.Array, b: jax.Array) -> jax.Array:
-  """Matrix product inside a Pallas Triton kernel as 3 TF32 tensor-core products (≈ float32)."""
-  from jax.experimental.pallas import triton as plt
-  return plt.dot(a, b, precision=lax.DotAlgorithmPreset.TF32_TF32_F32_X3)
-
-
-def _to_tf32(a: jax.Array) -> jax.Array:
-  """Truncates float32 to TF32's 10 mantissa bits (bit mask; for the emulation)."""
-  bits = lax.bitcast_convert_type(a, jnp.int32)
-  return lax.bitcast_convert_type(bits & jnp.int32(-8192), jnp.float32)
-
-
-def tf32x3_dot_emulated(a: jax.Array, b: jax.Array) -> jax.Array:
-  """3xTF32 in float32 arithmetic: a_hi b_hi + a_hi b_lo + a_lo b_hi with TF32 parts.
-
-  What `pallas_dot_tf32x3` does on tensor cores (there with round-to-nearest splits), for XLA on
-  CPU and Pallas' interpret mode, where the TF32 algorithms do not exist.
-  """
-  a_hi, b_hi = _to_tf32(a), _to_tf32(b)
-  a_lo, b_lo = _to_tf32(a - a_hi), _to_tf32(b - b_hi)
-  return xla_dot(a_hi, b_lo) + xla_dot(a_lo, b_hi) + xla_dot(a_hi, b_hi)
-
-
-DOT_PRECISIONS = ("ieee", "tf32x3")
-
-
-def _dot_for(precision: str, pallas: bool, interpret: bool):
-  """The `dot` for a precision ("ieee" or "tf32x3") and a backend."""
-  if precision == "ieee":
-    return pallas_dot if pallas and not interpret else xla_dot
-  if precision == "tf32x3":
-    if pallas and not interpret:
-      return pallas_dot_tf32x3
-    if jax.default_backend() == "gpu":
-      return lambda a, b: jnp.dot(a, b, precision=lax.DotAlgorithmPreset.TF32_TF32_F32_X3,
-                                  preferred_element_type=jnp.float32)
-    return tf32x3_dot_emulated
-  raise ValueError(f"unknown dot precision {precision!r}; expected one of {DOT_PRECISIONS}")
 
 
 def _mv(A: jax.Array, x: jax.Array) -> jax.Array:
@@ -270,8 +225,7 @@ def slack_floor(dtype) -> float:
 
 
 def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
-                dot: Callable[[jax.Array, jax.Array], jax.Array] = xla_dot,
-                refine: int = 0) -> Result:
+                dot: Callable[[jax.Array, jax.Array], jax.Array] = xla_dot) -> Result:
   """One padded QP in tiles, `iterations` Mehrotra predictor-corrector steps (module docstring).
 
   Written only with operations that Pallas' Triton backend lowers (elementwise ops, `where`,
@@ -290,7 +244,6 @@ def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
       equalities (all Python ints; padding at the end of each tile).
     iterations: fixed number of interior point steps (Python int; no early exit).
     dot: matrix product for the matrix-matrix products.
-    refine: steps of iterative refinement of each Newton solve against the unreduced system.
 
   Returns:
     `Result` with tuples of padded tiles x[c], s[r], z[r], and y (M,). Non-finite inputs give
@@ -367,26 +320,13 @@ def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
     r4 = a_mv(x) - b
     Hinv, AHinv, Finv = schur(hessian(_tmap(jnp.divide, z, s)))
 
-    def newton_once(v1, v2, v3, v4):
+    def newton(v1, v2, v3, v4):
       t = _tmap(lambda zr, a, c, sr: (zr * a - c) / sr, z, v3, v2, s)
       p1 = _tmap(jnp.add, v1, _bmtv(G, t))
       dy = _mv(Finv, ah_mv(AHinv, p1) - v4)
       dx = _qmv(Hinv, _tmap(jnp.subtract, p1, a_mtv(dy)))
       ds = _tmap(jnp.subtract, v3, _bmv(G, dx))
       dz = _tmap(lambda a, zr, d, sr: (a - zr * d) / sr, v2, z, ds, s)
-      return dx, ds, dz, dy
-
-    def newton(v1, v2, v3, v4):
-      dx, ds, dz, dy = newton_once(v1, v2, v3, v4)
-      for _ in range(refine):
-        e1 = _tmap(lambda v, a, c, d: v - (a + c + d), v1, _qmv(Q, dx), a_mtv(dy), _bmtv(G, dz))
-        e2 = _tmap(lambda rr, v, zr, dsr, sr, dzr: jnp.where(rr, v - (zr * dsr + sr * dzr), 0.0),
-                   real, v2, z, ds, s, dz)
-        e3 = _tmap(lambda v, a, d: v - (a + d), v3, _bmv(G, dx), ds)
-        e4 = v4 - a_mv(dx)
-        cx, cs, cz, cy = newton_once(e1, e2, e3, e4)
-        dx, ds, dz = _tmap(jnp.add, dx, cx), _tmap(jnp.add, ds, cs), _tmap(jnp.add, dz, cz)
-        dy = dy + cy
       return dx, ds, dz, dy
 
     neg = lambda t: _tmap(jnp.negative, t)
@@ -408,31 +348,17 @@ def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
   return Result(x, s, z, y)
 
 
-def solve_padded(Q: jax.Array, q: jax.Array, A: jax.Array, b: jax.Array, G: jax.Array,
-                 h: jax.Array, *, n: int, m: int, p: int, iterations: int,
-                 dot: Callable[[jax.Array, jax.Array], jax.Array] = xla_dot,
-                 refine: int = 0) -> Result:
-  """`solve_tiled` with a single tile: Q (N, N), q (N,), A (M, N), b (M,), G (P, N), h (P,).
-
-  Padding as in `pad_qp` (padded Q block = identity, h = 1 on padded rows, zeros elsewhere);
-  n, m, p are the real sizes. Returns the padded x (N,), s (P,), z (P,), y (M,).
-  """
-  res = solve_tiled(((Q,),), (q,), (A,), b, ((G,),), (h,), n_real=(n,), p_real=(p,), m=m,
-                    iterations=iterations, dot=dot, refine=refine)
-  return Result(res.x[0], res.s[0], res.z[0], res.y)
-
-
-def pad_qp(Q, q, A, b, G, h, sizes=None):
-  """Zero-pads one QP (leading batch axes allowed) to `sizes` = (N, M, P) (default: `padded_sizes`).
+def pad_qp(Q, q, A, b, G, h, sizes):
+  """Zero-pads one QP (leading batch axes allowed) to `sizes` = (N, M, P).
 
   Q is symmetrized (½(Q + Qᵀ), as qpax does) and gets 1 on its padded diagonal; padded rows of h
   are 1 (the inactive 0·x ≤ 1).
 
   Returns:
-    (Q, q, A, b, G, h) padded, and the real sizes (n, m, p).
+    (Q, q, A, b, G, h) padded.
   """
   n, m, p = Q.shape[-1], A.shape[-2], G.shape[-2]
-  N, M, P = padded_sizes(n, m, p) if sizes is None else sizes
+  N, M, P = sizes
   if N < n or M < m or P < p:
     raise ValueError(f"padded sizes {(N, M, P)} smaller than the QP's {(n, m, p)}")
   lead = Q.shape[:-2]
@@ -442,9 +368,8 @@ def pad_qp(Q, q, A, b, G, h, sizes=None):
 
   Q = 0.5 * (Q + jnp.swapaxes(Q, -1, -2))
   Qp = pad(Q, N - n, N - n) + jnp.diag((jnp.arange(N) >= n).astype(Q.dtype))
-  padded = (Qp, pad(q, N - n), pad(A, M - m, N - n), pad(b, M - m), pad(G, P - p, N - n),
-            pad(h, P - p, value=1.0))
-  return padded, (n, m, p)
+  return (Qp, pad(q, N - n), pad(A, M - m, N - n), pad(b, M - m), pad(G, P - p, N - n),
+          pad(h, P - p, value=1.0))
 
 
 TILINGS = ("split", "pow2")
@@ -514,8 +439,8 @@ def tile_qp(Q, q, A, b, G, h, layout: Layout):
   Returns:
     (Q, q, A, b, G, h) as `solve_tiled` takes them (Q: upper tiles only).
   """
-  (Qp, qp, Ap, bp, Gp, hp), _ = pad_qp(Q, q, A, b, G, h, (sum(layout.n_tiles), layout.M,
-                                                           sum(layout.p_tiles)))
+  Qp, qp, Ap, bp, Gp, hp = pad_qp(Q, q, A, b, G, h, (sum(layout.n_tiles), layout.M,
+                                                     sum(layout.p_tiles)))
   no = np.cumsum((0,) + layout.n_tiles)
   po = np.cumsum((0,) + layout.p_tiles)
   nc, nr = len(layout.n_tiles), len(layout.p_tiles)
@@ -537,19 +462,18 @@ def _untile(res: Result, layout: Layout) -> Result:
                 cat(res.z)[..., :layout.p], res.y[..., :layout.m])
 
 
-def _solver(layout: Layout, iterations: int, refine: int, dot):
+def _solver(layout: Layout, iterations: int, dot):
   return functools.partial(solve_tiled, n_real=layout.n_real, p_real=layout.p_real, m=layout.m,
-                           iterations=iterations, refine=refine, dot=dot)
+                           iterations=iterations, dot=dot)
 
 
-def solve(Q, q, A, b, G, h, iterations: int, *, tiling: str = TILING, sizes=None,
-          refine: int = 0, dot_precision: str = "ieee") -> Result:
+def solve(Q, q, A, b, G, h, iterations: int, *, tiling: str = TILING, sizes=None) -> Result:
   """One unpadded QP in XLA (tiles, runs `solve_tiled`, untiles). `vmap` it.
 
   Options as in `solve_batched`.
   """
   layout = layout_for(Q.shape[-1], A.shape[-2], G.shape[-2], tiling, sizes)
-  fn = _solver(layout, iterations, refine, _dot_for(dot_precision, pallas=False, interpret=False))
+  fn = _solver(layout, iterations, xla_dot)
   return _untile(fn(*tile_qp(Q, q, A, b, G, h, layout)), layout)
 
 
@@ -567,13 +491,11 @@ def _compiler_params(num_warps):
   return plt.CompilerParams(num_warps=num_warps, num_stages=1)
 
 
-def _pallas_call(tiles, layout, iterations, *, batched, interpret, num_warps, refine,
-                 dot_precision):
+def _pallas_call(tiles, layout, iterations, *, batched, interpret, num_warps):
   """One `pallas_call` on the tiled QP(s): grid (B,) if batched, else a single program."""
   from jax.experimental import pallas as pl
   interpret = jax.default_backend() != "gpu" if interpret is None else interpret
-  solver = _solver(layout, iterations, refine,
-                   _dot_for(dot_precision, pallas=True, interpret=interpret))
+  solver = _solver(layout, iterations, xla_dot if interpret else pallas_dot)
   leaves, treedef = jax.tree.flatten(tiles)
   nc, nr = len(layout.n_tiles), len(layout.p_tiles)
   out_sizes = list(layout.n_tiles) + list(layout.p_tiles) * 2 + [layout.M]
@@ -600,8 +522,7 @@ def _pallas_call(tiles, layout, iterations, *, batched, interpret, num_warps, re
 
 
 def solve_pallas(Q, q, A, b, G, h, iterations: int, *, tiling: str = TILING, sizes=None,
-                 interpret=None, num_warps: int | None = NUM_WARPS, refine: int = 0,
-                 dot_precision: str = "ieee") -> Result:
+                 interpret=None, num_warps: int | None = NUM_WARPS) -> Result:
   """One unpadded QP through a grid-less `pallas_call` (one program).
 
   Meant to be `vmap`ped: Pallas' batching rule turns the batch axis into the kernel's grid, one
@@ -610,14 +531,12 @@ def solve_pallas(Q, q, A, b, G, h, iterations: int, *, tiling: str = TILING, siz
   """
   layout = layout_for(Q.shape[-1], A.shape[-2], G.shape[-2], tiling, sizes)
   res = _pallas_call(tile_qp(Q, q, A, b, G, h, layout), layout, iterations, batched=False,
-                     interpret=interpret, num_warps=num_warps, refine=refine,
-                     dot_precision=dot_precision)
+                     interpret=interpret, num_warps=num_warps)
   return _untile(res, layout)
 
 
 def solve_batched(Q, q, A, b, G, h, iterations: int, backend: str = "jax", interpret=None, *,
-                  tiling: str = TILING, sizes=None, num_warps: int | None = NUM_WARPS,
-                  refine: int = 0, dot_precision: str = "ieee") -> Result:
+                  tiling: str = TILING, sizes=None, num_warps: int | None = NUM_WARPS) -> Result:
   """A batch of QPs: Q (B, n, n), q (B, n), A (B, m, n), b (B, m), G (B, p, n), h (B, p).
 
   The "pallas" backend is meant for float32 on a GPU (Triton); "jax" takes any float dtype.
@@ -631,9 +550,6 @@ def solve_batched(Q, q, A, b, G, h, iterations: int, backend: str = "jax", inter
       "pow2" (one tile each: n, p padded to the next power of two).
     sizes: (N, M, P) forces one tile each of these sizes (overrides `tiling`).
     num_warps: Triton warps per program (None: Triton's default, 4).
-    refine: iterative refinement steps per Newton solve (measured: no gain on the WBC's QPs).
-    dot_precision: "ieee" (float32 FMA products, the default) or "tf32x3" (the matrix products on
-      tensor cores as 3 TF32 passes, ≈ float32 accuracy; emulated off-GPU).
 
   Returns:
     `Result` with unpadded (B, ·) arrays.
@@ -641,11 +557,10 @@ def solve_batched(Q, q, A, b, G, h, iterations: int, backend: str = "jax", inter
   layout = layout_for(Q.shape[-1], A.shape[-2], G.shape[-2], tiling, sizes)
   tiles = tile_qp(Q, q, A, b, G, h, layout)
   if backend == "jax":
-    dot = _dot_for(dot_precision, pallas=False, interpret=False)
-    res = jax.vmap(_solver(layout, iterations, refine, dot))(*tiles)
+    res = jax.vmap(_solver(layout, iterations, xla_dot))(*tiles)
   elif backend == "pallas":
     res = _pallas_call(tiles, layout, iterations, batched=True, interpret=interpret,
-                       num_warps=num_warps, refine=refine, dot_precision=dot_precision)
+                       num_warps=num_warps)
   else:
     raise ValueError(f"unknown backend {backend!r}; expected 'jax' or 'pallas'")
   return _untile(res, layout)

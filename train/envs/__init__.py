@@ -1,4 +1,4 @@
-"""Env registry: `train.envs.make(name, **kwargs)`.
+"""Env registry: `train.envs.make(name, config, residual=...)`.
 
 An env follows the Brax / MuJoCo Playground interface, for a single (unbatched) env:
 
@@ -17,89 +17,85 @@ with `State` = `train.wrappers.State(data, obs, reward, done, metrics, info)` (a
   env.observation_size   {"state": (obs_size,), "privileged_state": (priv_size,)}
   env.action_scale       (nu,) torque limits; the actor's mean and std are in these units
 
-The constructor takes `residual: bool`: True means the action is tau_r and the env applies
+An env is built from its config (a frozen dataclass, `default_config(name)`; `train.config`
+overrides it) and `residual: bool`: True means the action is tau_r and the env applies
 tau_b + tau_r; False means the action is the full torque. The training wrappers add
 `info["truncation"]`, the time limit and auto-reset; envs need not.
 
-The biped env registers itself from `train/env.py` under the robot names:
-
-  from train import envs
-  envs.register("kangaroo", lambda **kw: BipedEnv("kangaroo", **kw))
-
-`make` imports `train.env` the first time it meets an unknown name. Names "brax:<name>" wrap
-`brax.envs.get_environment(<name>)` with `BraxEnv`.
+Registered: the paper's bipeds ("kangaroo", "h1_2", "bruce": `train.envs.biped.BipedEnv`), the
+point-mass check ("point_mass_oracle"), and "brax:<name>" (`brax.envs.get_environment(<name>)`
+through `BraxEnv`, which takes no config).
 """
 
 from __future__ import annotations
 
-import importlib
-from typing import Any, Callable, Dict, Tuple
+from typing import Any, Callable, Dict, NamedTuple, Optional, Tuple
 
-from train.envs.point_mass import PointMassOracle
-
-_REGISTRY: Dict[str, Callable[..., Any]] = {}
-_HOOK_MODULES = ("train.env",)
-_hooks_loaded = False
+from train.envs.point_mass import PointMassConfig, PointMassOracle
 
 
-_PPO_DEFAULTS: Dict[str, Dict[str, Any]] = {}
+class _Entry(NamedTuple):
+  factory: Callable[..., Any]  # (config, residual) -> env
+  config: Callable[[], Any]  # () -> the default config
 
 
-def register(name: str, factory: Callable[..., Any],
-             ppo_defaults: Dict[str, Any] | None = None) -> None:
-  """Registers `factory(**kwargs) -> env` under `name` (replacing any earlier one).
-
-  `ppo_defaults` are `PPOConfig` overrides (dotted keys allowed) that suit this env, applied by
-  `train.run` under the user's own flags (e.g. the episode length of a 10 s episode).
-  """
-  _REGISTRY[name] = factory
-  _PPO_DEFAULTS[name] = dict(ppo_defaults or {})
+_REGISTRY: Dict[str, _Entry] = {}
+BIPEDS = ("kangaroo", "h1_2", "bruce")
 
 
-def ppo_defaults(name: str) -> Dict[str, Any]:
-  """The env's recommended `PPOConfig` overrides ({} for unknown names)."""
-  _load_hooks()
-  return dict(_PPO_DEFAULTS.get(name, {}))
+def register(name: str, factory: Callable[..., Any], default_config: Callable[[], Any]) -> None:
+  """Registers `factory(config, residual) -> env` under `name`, with its default config."""
+  _REGISTRY[name] = _Entry(factory, default_config)
 
 
-def _load_hooks() -> list:
-  """Imports the modules that register more envs; returns the import errors met."""
-  global _hooks_loaded
-  errors = []
-  if not _hooks_loaded:
-    for module in _HOOK_MODULES:
-      try:
-        importlib.import_module(module)
-      except ModuleNotFoundError as e:
-        if e.name != module:  # the module exists but one of its imports is missing
-          errors.append(f"{module}: {e!r}")
-          continue
-      except Exception as e:  # pylint: disable=broad-except
-        errors.append(f"{module}: {e!r}")
-        continue
-    _hooks_loaded = not errors
-  return errors
+def _biped(name: str) -> _Entry:
+  def factory(config, residual):
+    from train.envs import biped  # pylint: disable=g-import-not-at-top  (MJX, robots)
+    return biped.BipedEnv(name, config, residual)
+
+  def config():
+    from train.envs import biped  # pylint: disable=g-import-not-at-top
+    return biped.EnvConfig()
+
+  return _Entry(factory, config)
+
+
+def _check(name: str) -> None:
+  if name not in _REGISTRY and not name.startswith("brax:"):
+    raise KeyError(f"unknown env {name!r}; known envs: {sorted(_REGISTRY)} (and 'brax:<name>')")
 
 
 def names() -> Tuple[str, ...]:
-  """Registered env names (after trying the `train.env` hook)."""
-  _load_hooks()
   return tuple(sorted(_REGISTRY))
 
 
-def make(name: str, **kwargs: Any):
-  """Builds env `name` with constructor `kwargs` (e.g. residual=True, beta=1.0)."""
+def default_config(name: str) -> Optional[Any]:
+  """The env's default config (None for an env that takes none).
+
+  Raises:
+    KeyError: unknown env name.
+  """
+  _check(name)
+  return None if name.startswith("brax:") else _REGISTRY[name].config()
+
+
+def make(name: str, config: Optional[Any] = None, residual: bool = True):
+  """Builds env `name` from `config` (None: its default).
+
+  Raises:
+    KeyError: unknown env name.
+  """
+  _check(name)
   if name.startswith("brax:"):
     from train.envs.brax_adapter import BraxEnv  # pylint: disable=g-import-not-at-top
-    kwargs.pop("residual", None)
-    return BraxEnv.from_name(name[len("brax:"):], **kwargs)
-  errors = [] if name in _REGISTRY else _load_hooks()
-  if name not in _REGISTRY:
-    msg = f"unknown env {name!r}; known envs: {sorted(_REGISTRY)} (and 'brax:<name>')"
-    if errors:
-      msg += "; registering hooks failed: " + "; ".join(errors)
-    raise KeyError(msg)
-  return _REGISTRY[name](**kwargs)
+    if config is not None:
+      raise ValueError(f"{name} takes no env config")
+    return BraxEnv.from_name(name[len("brax:"):])
+  entry = _REGISTRY[name]
+  return entry.factory(entry.config() if config is None else config, residual)
 
 
-register("point_mass_oracle", PointMassOracle)
+register("point_mass_oracle", lambda config, residual: PointMassOracle(config, residual),
+         PointMassConfig)
+for _name in BIPEDS:
+  _REGISTRY[_name] = _biped(_name)

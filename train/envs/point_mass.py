@@ -9,18 +9,20 @@ m' = 1). It exercises the whole training path in seconds on a CPU.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 
 from train.wrappers import State
 
 
-class PointMassOracle:
-  """Point mass regulation with base and oracle torques.
+@dataclasses.dataclass(frozen=True)
+class PointMassConfig:
+  """Point-mass task settings.
 
-  Args:
+  Attributes:
     dim: number of joints / actuated axes (nu).
-    residual: the action is a residual added to tau_b (else the full torque).
     beta: mass randomization strength, m' = 1 + beta * U(-0.5, 0.5) per episode.
     torque_limit: |tau| limit per axis (N), the action scale.
     dt: time step (s).
@@ -29,19 +31,44 @@ class PointMassOracle:
     torque_reward: add R_tau = exp(-|tau - tau*|) (the paper's R_tau, kept by ResRL).
     max_position: |x| beyond which the episode terminates early.
   """
+  dim: int = 2
+  beta: float = 0.0
+  torque_limit: float = 4.0
+  dt: float = 0.05
+  kp: float = 4.0
+  kd: float = 3.0
+  base_gain: float = 0.5
+  bias: float = 0.5
+  torque_reward: bool = True
+  max_position: float = 2.0
 
-  def __init__(self, dim: int = 2, residual: bool = True, beta: float = 0.0,
-               torque_limit: float = 4.0, dt: float = 0.05, kp: float = 4.0, kd: float = 3.0,
-               base_gain: float = 0.5, bias: float = 0.5, torque_reward: bool = True,
-               max_position: float = 2.0):
-    self.dim = int(dim)
+  def __post_init__(self):
+    if self.dim < 1:
+      raise ValueError(f"PointMassConfig.dim must be >= 1, got {self.dim}")
+    if not (0 <= self.beta < 2):
+      raise ValueError(f"PointMassConfig.beta must lie in [0, 2), got {self.beta}")
+    if not self.torque_limit > 0 or not self.dt > 0:
+      raise ValueError("PointMassConfig.torque_limit and dt must be > 0")
+
+
+class PointMassOracle:
+  """Point mass regulation with base and oracle torques (a quick CPU check of the learner).
+
+  Args:
+    config: `PointMassConfig`.
+    residual: the action is a residual added to tau_b (else the full torque).
+  """
+
+  def __init__(self, config: PointMassConfig = PointMassConfig(), residual: bool = True):
+    self.config = config
+    self.dim = int(config.dim)
     self.residual = bool(residual)
-    self.beta = float(beta)
-    self.torque_limit = float(torque_limit)
-    self.dt, self.kp, self.kd = float(dt), float(kp), float(kd)
-    self.base_gain, self.bias = float(base_gain), float(bias)
-    self.torque_reward = bool(torque_reward)
-    self.max_position = float(max_position)
+    self.beta = float(config.beta)
+    self.torque_limit = float(config.torque_limit)
+    self.dt, self.kp, self.kd = float(config.dt), float(config.kp), float(config.kd)
+    self.base_gain, self.bias = float(config.base_gain), float(config.bias)
+    self.torque_reward = bool(config.torque_reward)
+    self.max_position = float(config.max_position)
 
   @property
   def action_size(self) -> int:

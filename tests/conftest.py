@@ -1,0 +1,75 @@
+"""Fixtures shared by several test modules.
+
+Each fixture hands out a small builder function (the tests call it with their own arguments):
+  standing     `(name, perturb=0.0, seed=0) -> (robot, dyn, ref)`: a robot at its standing
+               keyframe (optionally perturbed) and task references that hold it there
+               (test_wbc, test_wrench, test_dense_ip, test_wbc_benchmark).
+  cast         `(tree, dtype) -> tree` of jnp arrays of that dtype.
+  random_qps   `(n, m, p, count, seed=0) -> [Q, q, A, b, G, h]`, stacked random QPs
+               (test_dense_ip, test_env).
+"""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import robots
+import wbc_jax
+from wbc_jax import controller
+
+
+def _standing(name, perturb=0.0, seed=0):
+  r = robots.load(name)
+  m = r.mj_model
+  d = mujoco.MjData(m)
+  mujoco.mj_resetDataKeyframe(m, d, 0)
+  if perturb:
+    rng = np.random.default_rng(seed)
+    d.qpos[7:] += perturb * rng.normal(size=m.nq - 7)
+    d.qvel[:] = 5 * perturb * rng.normal(size=m.nv)
+  wbc_jax.forward_mujoco(m, d)
+  spec = wbc_jax.DynamicsSpec.from_robot(r)
+  dyn = wbc_jax.from_mujoco(m, d, spec)
+  com = np.asarray(dyn.com)
+  ref = controller.TaskReferences(
+      dcm=com, vrp=com, foot_pos=np.asarray(dyn.foot_pos), foot_vel=np.zeros((2, 3)),
+      foot_acc=np.zeros((2, 3)), foot_yaw=np.zeros(2), foot_yaw_rate=np.zeros(2),
+      stance=np.ones(2))
+  return r, dyn, ref
+
+
+def _cast(tree, dtype):
+  return jax.tree.map(lambda x: jnp.asarray(x, dtype), tree)
+
+
+def _random_qp(n, m, p, rng):
+  """Strictly convex, strictly feasible, with some inequalities active at the optimum."""
+  L = rng.normal(size=(n, n))
+  Q = L @ L.T / n + 0.1 * np.eye(n)
+  q = rng.normal(size=n)
+  x0 = rng.normal(size=n)
+  A = rng.normal(size=(m, n))
+  G = rng.normal(size=(p, n))
+  return Q, q, A, A @ x0, G, G @ x0 + rng.uniform(0.0, 1.0, size=p)
+
+
+def _random_qps(n, m, p, count, seed=0):
+  rng = np.random.default_rng(seed)
+  return [np.stack(a) for a in zip(*[_random_qp(n, m, p, rng) for _ in range(count)])]
+
+
+@pytest.fixture(scope="session")
+def standing():
+  return _standing
+
+
+@pytest.fixture(scope="session")
+def cast():
+  return _cast
+
+
+@pytest.fixture(scope="session")
+def random_qps():
+  return _random_qps

@@ -1,0 +1,221 @@
+"""The training loop: PPO updates, evaluations, checkpoints (Brax's `ppo.train` counterpart).
+
+`train(env, cfg)` compiles the two halves of an update (`PPO.rollout_step`, `PPO.update_step`)
+ahead of time, side by side, and the evaluator in the background while training runs, so that
+neither the first update nor the throughput waits for it. Every update's metrics carry its timing:
+`time/rollout_s` (env steps and policy forward passes), `time/update_s` (GAE, the epochs of SGD,
+Adam, the normalizer), `time/training_s` (the updates' own time so far), `time/compile_s` (to the
+first update) and `time/wall_s` (since `train` started). `steps_per_second` counts training only.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Callable, Dict, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+from train import evaluator as evaluator_lib
+from train import networks as networks_lib
+from train import ppo as ppo_lib
+
+
+def make_training_evaluator(env, networks: networks_lib.PPONetworks,
+                            cfg: ppo_lib.PPOConfig) -> Callable:
+  """`((policy_params, normalizer), key) -> Episodes` of the mean action on `cfg.eval_episodes`
+  episodes of `cfg.eval_length` steps (0: `episode_length`) of the unwrapped `env`."""
+  return evaluator_lib.make_evaluator(env, evaluator_lib.actor_policy(networks),
+                                      cfg.eval_episodes, cfg.eval_length or cfg.episode_length)
+
+
+def eval_steps(cfg: ppo_lib.PPOConfig) -> list:
+  """Env-step marks at which `train` evaluates: `num_evals` evenly spaced, ending at the end."""
+  if cfg.num_evals <= 0:
+    return []
+  if cfg.num_evals == 1:
+    return [cfg.num_timesteps]
+  return [round(i * cfg.num_timesteps / (cfg.num_evals - 1)) for i in range(cfg.num_evals)]
+
+
+class EpisodeTracker:
+  """Turns per-update sums of finished episodes into means, keeping the last value when no
+  episode finished in an update."""
+
+  def __init__(self):
+    self.values = {"return": float("nan"), "length": float("nan"), "success": float("nan")}
+
+  def __call__(self, metrics: Dict[str, float]) -> Dict[str, float]:
+    out = {k: v for k, v in metrics.items() if not k.startswith("episode/")}
+    n = metrics.get("episode/done", 0.0)
+    if n > 0:
+      for k in self.values:
+        self.values[k] = metrics[f"episode/{k}"] / n
+    out["episode/count"] = n
+    out.update({f"episode/{k}": v for k, v in self.values.items()})
+    return out
+
+
+class TrainResult(NamedTuple):
+  """Output of `train`: the final state, the PPO functions and every update's metrics."""
+  training_state: ppo_lib.TrainingState
+  ppo: ppo_lib.PPO
+  metrics: list
+
+
+def train(env, cfg: ppo_lib.PPOConfig, *,
+          initial_state: Optional[ppo_lib.TrainingState] = None,
+          progress_fn: Optional[Callable[[int, Dict[str, float]], None]] = None,
+          checkpoint_fn: Optional[Callable[[ppo_lib.TrainingState], None]] = None,
+          ppo: Optional[ppo_lib.PPO] = None) -> TrainResult:
+  """Trains until `cfg.num_timesteps` env steps.
+
+  Args:
+    env: a single env following the `train.envs` contract.
+    cfg: the run's config.
+    initial_state: a restored `TrainingState` to continue from (envs are reset).
+    progress_fn: called after every update with (env_steps, metrics of that update).
+    checkpoint_fn: called with the state every `cfg.checkpoint_every` updates and at the end.
+    ppo: reuse a `train.ppo.make_ppo(env, cfg)` (saves a compile); pass
+      `make_ppo(env, cfg, devices)` to train data-parallel.
+
+  Returns:
+    `TrainResult`.
+  """
+  ppo = ppo or ppo_lib.make_ppo(env, cfg)
+  t_start = time.perf_counter()
+  ts = (ppo.place(initial_state) if initial_state is not None
+        else ppo.init(jax.random.PRNGKey(cfg.seed)))
+  reset_key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), int(ts.update_steps))
+  rs = ppo.reset(reset_key)
+  tracker = EpisodeTracker()
+  history = []
+  last_saved = int(ts.update_steps)
+  start = int(ts.env_steps)
+  # A fresh run evaluates at step 0 too; a resumed one only at the marks still ahead.
+  marks = [m for m in eval_steps(cfg) if m > start or m == start == 0]
+  eval_key = jax.random.PRNGKey(cfg.seed + 2)
+  # The evaluator compiles in the background while training runs; evaluations that fall due
+  # before it is ready wait in `pending` (with the parameters of their step) and run as soon as
+  # it is, so neither the first update nor the training throughput waits for it.
+  evaluator = (_BackgroundCompile(make_training_evaluator(env, ppo.networks, cfg),
+                                  (ts.params["policy"], ts.normalizer), eval_key)
+               if marks else None)
+  pending = []
+
+  def evaluate(policy_params, normalizer, env_steps: int) -> Dict[str, float]:
+    t0 = time.perf_counter()
+    out = evaluator.compiled()((policy_params, normalizer), eval_key)
+    out = {k: float(v) for k, v in jax.device_get(evaluator_lib.training_metrics(out)).items()}
+    out["eval/wall_s"] = time.perf_counter() - t0
+    out["eval/env_steps"] = int(env_steps)
+    out["time/first_eval_compile_s"] = evaluator.compile_s
+    return out
+
+  # The two halves of an update compile ahead of time, side by side (XLA compiles off the GIL).
+  rollout_c, update_c = compile_steps(ppo, ts, rs)
+  compile_s = time.perf_counter() - t_start
+  if marks and marks[0] == 0:
+    marks.pop(0)
+    pending.append((ts.params["policy"], ts.normalizer, int(ts.env_steps)))
+  train_s = 0.0
+  while int(ts.env_steps) < cfg.num_timesteps:
+    t0 = time.perf_counter()
+    rollout, rs, stats = rollout_c(ts, rs)
+    jax.block_until_ready(rollout)
+    t1 = time.perf_counter()
+    ts, metrics = update_c(ts, rollout, stats)
+    metrics = tracker({k: float(v) for k, v in jax.device_get(metrics).items()})
+    t2 = time.perf_counter()
+    train_s += t2 - t0
+    steps = int(ts.env_steps)
+    # Training throughput only: compiling and evaluating are not counted.
+    metrics["steps_per_second"] = cfg.steps_per_update / max(t2 - t0, 1e-9)
+    metrics["env_steps"] = steps
+    metrics["update"] = int(ts.update_steps)
+    metrics["time/rollout_s"] = t1 - t0
+    metrics["time/update_s"] = t2 - t1
+    metrics["time/training_s"] = train_s
+    metrics["time/compile_s"] = compile_s
+    if marks and steps >= marks[0]:  # the last mark is num_timesteps: the final update evaluates
+      marks = [m for m in marks if m > steps]
+      pending.append((ts.params["policy"], ts.normalizer, steps))
+    last = steps >= cfg.num_timesteps
+    while pending and (last or evaluator.ready()):
+      out = evaluate(*pending.pop(0))
+      if out["eval/env_steps"] == steps:
+        metrics.update(out)
+      else:  # a late evaluation of an earlier step: its own row, before this update's
+        out["env_steps"] = out["eval/env_steps"]
+        history.append(out)
+        if progress_fn is not None:
+          progress_fn(out["eval/env_steps"], out)
+    metrics["time/wall_s"] = time.perf_counter() - t_start
+    history.append(metrics)
+    if progress_fn is not None:
+      progress_fn(steps, metrics)
+    if checkpoint_fn is not None and int(ts.update_steps) % cfg.checkpoint_every == 0:
+      checkpoint_fn(ts)
+      last_saved = int(ts.update_steps)
+  if pending:  # no update ran (already at num_timesteps)
+    for p in pending:
+      out = evaluate(*p)
+      out["env_steps"] = out["eval/env_steps"]
+      history.append(out)
+      if progress_fn is not None:
+        progress_fn(out["eval/env_steps"], out)
+  if checkpoint_fn is not None and int(ts.update_steps) != last_saved:
+    checkpoint_fn(ts)
+  return TrainResult(ts, ppo, history)
+
+
+class _BackgroundCompile:
+  """Compiles `fn(*example_args)` ahead of time on a daemon thread."""
+
+  def __init__(self, fn: Callable, *example_args):
+    self.fn = fn
+    self.compile_s = float("nan")
+    self._result = None
+    self._error = None
+    self._thread = threading.Thread(target=self._run, args=example_args, daemon=True)
+    self._t0 = time.perf_counter()
+    self._thread.start()
+
+  def _run(self, *args):
+    try:
+      self._result = self.fn.lower(*args).compile()
+    except Exception as e:  # pylint: disable=broad-except  (re-raised by `compiled`)
+      self._error = e
+    self.compile_s = time.perf_counter() - self._t0
+
+  def ready(self) -> bool:
+    return not self._thread.is_alive()
+
+  def compiled(self):
+    self._thread.join()
+    if self._error is not None:
+      raise self._error
+    return self._result
+
+
+def compile_steps(ppo: ppo_lib.PPO, ts: ppo_lib.TrainingState, rs: ppo_lib.RolloutState):
+  """`ppo.rollout_step` and `ppo.update_step` compiled for these states, on two threads."""
+  rollout_shape = jax.eval_shape(ppo.rollout_step, ts, rs)
+  update = _BackgroundCompile(ppo.update_step, ts, rollout_shape[0], rollout_shape[2])
+  rollout = ppo.rollout_step.lower(ts, rs).compile()
+  return rollout, update.compiled()
+
+
+def make_policy(ppo: ppo_lib.PPO, ts: ppo_lib.TrainingState, deterministic: bool = True):
+  """`(carry, obs dict, key) -> (carry, action)` for B envs from a training state."""
+  nets = ppo.networks
+
+  def policy(carry, obs, key=None):
+    x = networks_lib.normalize(ts.normalizer["state"], obs["state"], nets.config.obs_clip)
+    carry, mean, log_std = nets.actor.apply(ts.params["policy"], carry, x)
+    if deterministic:
+      return carry, mean
+    return carry, mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+
+  return policy
