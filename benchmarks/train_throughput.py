@@ -28,6 +28,7 @@ import jax.numpy as jnp
 from train import envs
 from train import ppo as ppo_lib
 from train import run as run_lib
+from train import trainer
 
 
 def bench(robot: str, num_envs: int, updates: int, method: str,
@@ -54,7 +55,7 @@ def bench(robot: str, num_envs: int, updates: int, method: str,
   env_s = (time.perf_counter() - t0) / updates
 
   t0 = time.perf_counter()
-  rollout_c, update_c = ppo_lib.compile_steps(ppo, ts, rs)
+  rollout_c, update_c = trainer.compile_steps(ppo, ts, rs)
   train_compile = time.perf_counter() - t0
   roll, upd = [], []
   for i in range(updates + 1):

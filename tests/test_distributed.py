@@ -14,7 +14,9 @@ also shows that process 1 wrote none. The single-process reference gets its own 
 
 The coordinator port is picked at runtime (a free localhost port); every process runs under a
 deadline, all are killed as soon as one fails (the other would otherwise wait for its peer), and
-a failure shows every process's stdout and stderr.
+a failure shows every process's stdout and stderr. Each process compiles from scratch (its own
+empty JAX_COMPILATION_CACHE_DIR). gloo, jax 0.10's default CPU collectives, is also set
+explicitly (JAX_CPU_COLLECTIVES_IMPLEMENTATION); `train.run` itself needs no change for it.
 """
 
 import json
@@ -31,11 +33,12 @@ from flax import serialization
 pytestmark = pytest.mark.slow
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TIMEOUT_S = 480  # measured ~50 s for the whole test on a 2-core CPU
+TIMEOUT_S = 480  # measured 45 s for the whole module on a 2-core CPU (105 s on a loaded one)
 UPDATES = 2
 NUM_ENVS = 4
 UNROLL = 8
-# Relative to each leaf's largest magnitude; measured ~1e-7 (summation order of the all-reduce).
+# Relative to each leaf's largest magnitude; measured: params 1.6e-6 (an LSTM bias), losses 1e-7
+# (summation order of the all-reduced gradient).
 RTOL = 1e-5
 # Losses like loss/policy are small differences of O(1) terms: absolute floor.
 METRIC_ATOL = 1e-5
@@ -52,7 +55,7 @@ def _free_port() -> int:
     return s.getsockname()[1]
 
 
-def _base_env() -> dict:
+def _base_env(cache_dir) -> dict:
   env = {k: v for k, v in os.environ.items()
          if not k.startswith(("JAX_COORDINATOR", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID",
                               "JAX_LOCAL_DEVICE_IDS"))}
@@ -62,6 +65,8 @@ def _base_env() -> dict:
   # One device per process (an inherited --xla_force_host_platform_device_count would not hurt
   # with --devices 1, but keep the setup exactly 2 processes x 1 device).
   env.pop("XLA_FLAGS", None)
+  # A compilation cache of this job alone (train.run otherwise shares one under ~/.cache).
+  env["JAX_COMPILATION_CACHE_DIR"] = str(cache_dir)
   return env
 
 
@@ -143,11 +148,12 @@ def runs(tmp_path_factory):
     address = f"localhost:{_free_port()}"
     jobs = []
     for rank in range(2):
-      env = _base_env()
+      env = _base_env(root / f"cache{attempt}_{rank}")
       env.update(JAX_COORDINATOR_ADDRESS=address, JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(rank))
       jobs.append((f"process{rank}", cmd + ["--distributed", "--out", str(multi)] + TRAIN_ARGS,
                    env, str(logs)))
-    jobs.append(("single", cmd + ["--out", str(single)] + TRAIN_ARGS, _base_env(), str(logs)))
+    jobs.append(("single", cmd + ["--out", str(single)] + TRAIN_ARGS,
+                 _base_env(root / f"cache{attempt}_single"), str(logs)))
     results, timed_out = _run_all(jobs, TIMEOUT_S)
     failed = timed_out or any(rc != 0 for rc, _, _ in results.values())
     port_taken = any("address already in use" in err.lower() for _, _, err in results.values())

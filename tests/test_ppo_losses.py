@@ -140,7 +140,10 @@ def test_compute_loss_combines_terms_per_eq9():
   rollout = losses.Rollout(tr, networks_lib.init_carry(net_cfg, (2,)), boot)
   cfg = ppo_lib.make_config("bor", normalize_advantage=False, entropy_cost=0.01,
                             value_cost=0.5, discounting=0.9, gae_lambda=0.8)
-  loss_fn = lambda c: jax.jit(lambda p: losses.compute_loss(p, norm, rollout, nets, c))
+  # `compute_loss` takes its value targets and advantages from `with_targets`; from the critic in
+  # `p` itself they are the ones recomputed below.
+  loss_fn = lambda c: jax.jit(lambda p: losses.compute_loss(
+      p, norm, losses.with_targets(p, norm, rollout, nets, c), nets, c))
   loss, m = loss_fn(cfg)(params)
 
   mean, log_std = losses.replay_policy(nets, params["policy"], tr.obs["state"],
@@ -211,7 +214,21 @@ def test_fixed_targets_match_in_loss_targets_at_the_same_critic_and_stay_fixed()
   cfg = ppo_lib.make_config("bor", normalize_advantage=False, discounting=0.9, gae_lambda=0.8)
   fixed = losses.with_targets(params, norm, rollout, nets, cfg)
   assert fixed.transitions.advantage.shape == (4, 2)
-  l_brax, m_brax = losses.compute_loss(params, norm, rollout, nets, cfg)
+
+  def in_loss(p):
+    """The in-loss (Brax) form, which `compute_loss` no longer computes itself: targets from the
+    critic in `p`, through `compute_gae`."""
+    clip = nets.config.obs_clip
+    value = lambda x: nets.critic.apply(
+        p["value"], networks_lib.normalize(norm["privileged_state"], x, clip))
+    vs, adv = losses.compute_gae(tr.truncation, tr.termination, tr.reward * cfg.reward_scaling,
+                                 value(tr.obs["privileged_state"]),
+                                 value(boot["privileged_state"]), cfg.gae_lambda,
+                                 cfg.discounting)
+    own = rollout._replace(transitions=tr._replace(value_target=vs, advantage=adv))
+    return losses.compute_loss(p, norm, own, nets, cfg)
+
+  l_brax, m_brax = in_loss(params)
   l_fixed, m_fixed = losses.compute_loss(params, norm, fixed, nets, cfg)
   assert float(l_fixed) == pytest.approx(float(l_brax), rel=1e-6)
   # A different critic: the value loss is measured against the stored targets.
@@ -220,5 +237,5 @@ def test_fixed_targets_match_in_loss_targets_at_the_same_critic_and_stay_fixed()
   v_new = nets.critic.apply(other["value"], tr.obs["privileged_state"])
   ref = np.mean((np.asarray(v_new) - np.asarray(fixed.transitions.value_target)) ** 2)
   assert float(m_moved["loss/value"]) == pytest.approx(ref, rel=1e-5)
-  _, m_moved_brax = losses.compute_loss(moved, norm, rollout, nets, cfg)
+  _, m_moved_brax = in_loss(moved)
   assert abs(float(m_moved_brax["loss/value"]) - ref) > 1e-3

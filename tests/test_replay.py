@@ -157,10 +157,11 @@ def test_bad_policy_directory_is_a_clear_error(base_replay, tmp_path, capsys):
 
 def test_video_without_a_writer_is_a_clear_error(capsys, monkeypatch):
   # Hide both writer libraries, installed or not.
-  for mod in ("mediapy", "imageio", "imageio.v2"):
+  for mod in ("mediapy", "imageio", "imageio.v2", "imageio_ffmpeg"):
     monkeypatch.setitem(sys.modules, mod, None)
   rc = RP.main(["--policy", "base", "--robot", ROBOT, "--seconds", "0.1", "--video", "x.mp4"])
-  assert rc == 2 and "--video needs mediapy or imageio" in capsys.readouterr().err
+  err = capsys.readouterr().err
+  assert rc == 2 and "--video: writing a video needs mediapy and ffmpeg, or imageio" in err
 
 
 def test_exports_carry_the_base_controller_they_were_trained_on(tmp_path, capsys):

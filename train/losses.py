@@ -31,11 +31,9 @@ class Transition(NamedTuple):
     episode_start: [T, B] 1.0 where obs is the first of an episode; the carry was reset there.
     behavior_log_prob: [T, B] log pi_old(action | history).
     sup_target: [T, B, nu] supervised target (tau* - tau_b, or tau* for direct torque).
-    value_target: [T, B] GAE value targets v_s, or None. `with_targets` fills it (and
+    value_target: [T, B] GAE value targets v_s; None until `with_targets` fills it (and
       `advantage`) once per update from the critic before the epochs, as rsl_rl and most PPO
-      codes do; left None, `compute_loss` recomputes them from the current critic on every
-      minibatch, as Brax does. Fixed targets keep many epochs from chasing the critic's own
-      moving bootstrap.
+      codes do: fixed targets keep many epochs from chasing the critic's own moving bootstrap.
     advantage: [T, B] GAE advantages, or None (see `value_target`).
   """
   obs: Dict[str, jax.Array]
@@ -215,11 +213,10 @@ def compute_loss(params: Dict[str, Any], normalizer: Dict[str, networks_lib.Runn
                                 rollout.initial_carry)
   log_prob = networks_lib.gaussian_log_prob(data.action, mean, log_std)
 
-  values, bootstrap_value = _values(params["value"], normalizer, rollout, networks)
-  if data.advantage is None:  # Brax's way: targets from the current critic
-    vs, advantages = _targets(rollout, values, bootstrap_value, cfg)
-  else:  # fixed once per update by `with_targets`
-    vs, advantages = data.value_target, data.advantage
+  if data.advantage is None:
+    raise ValueError("compute_loss needs the value targets and advantages of `with_targets`")
+  values = _values(params["value"], normalizer, rollout, networks)[0]
+  vs, advantages = data.value_target, data.advantage  # fixed once per update
   if cfg.normalize_advantage:
     advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
 

@@ -28,10 +28,10 @@ BIPED = {
 # Per backend. The paper trains one env with many gradient steps per sample; a CPU keeps that
 # ratio with 16 epochs of 4 minibatches (64 Adam steps per rollout) on a few envs.
 BIPED_BACKEND = {
-    "cpu": {"num_envs": 8, "num_minibatches": 4, "num_updates_per_batch": 16,
-            "learning_rate": 5e-4},
-    "gpu": {"num_envs": 512, "num_minibatches": 4, "num_updates_per_batch": 16,
-            "learning_rate": 5e-4},
+    "cpu": {"num_envs": 8, "unroll_length": 32, "num_minibatches": 4,
+            "num_updates_per_batch": 16, "learning_rate": 5e-4},
+    "gpu": {"num_envs": 512, "unroll_length": 32, "num_minibatches": 4,
+            "num_updates_per_batch": 16, "learning_rate": 5e-4},
 }
 
 def ppo_defaults(robot: str, backend: str | None = None) -> Dict[str, Any]:

@@ -382,23 +382,12 @@ def to_log(rows: List[dict]) -> walking.Log:
                fallback=col("fallback"), saturation=col("saturation"))
 
 
-def _check_video_writer():
-  """Raises ReplayError unless `wbc_jax.walk._write_video` has a library to write with."""
-  for mod in ("mediapy", "imageio"):
-    try:
-      __import__(mod)
-      return
-    except ImportError:
-      pass
-  raise ReplayError("--video needs mediapy or imageio (pip install -e '.[notebook]')")
-
-
 def replay(robot: str, policy: str = "base", beta: float = 1.0, seconds: float = 5.0,
            episodes: int = 1, seed: int = 0, video: Optional[str] = None, **env_fields) -> dict:
   """Replays `episodes` episodes of seed `seed`, as `train.evaluate` draws them.
 
   Returns:
-    With one episode, the walking CLI's JSON (`wbc_jax.walk.summarize`) plus the termination
+    With one episode, the walking CLI's JSON (`wbc_jax.walking.summarize`) plus the termination
     reason; with several, the evaluation's metrics (success rate, DCM and foot tracking in cm as
     mean ± std over episodes of each episode's mean, return without R_τ).
 
@@ -406,11 +395,14 @@ def replay(robot: str, policy: str = "base", beta: float = 1.0, seconds: float =
     ReplayError: bad policy, robot/policy mismatch, or no way to write the video.
   """
   pol = load_policy(policy)
+  if video:
+    try:
+      render.check_video_writer()
+    except RuntimeError as e:
+      raise ReplayError(f"--video: {e}") from None
   exported_robot = pol.config.get("robot")
   if exported_robot and exported_robot != robot:
     raise ReplayError(f"the exported policy was trained on {exported_robot!r}, not {robot!r}")
-  if video:
-    _check_video_writer()
   config = policy_env_config(pol, beta, seconds, **env_fields)
   rep = Replay(robot, pol, config)  # unknown robot: ValueError
   keys = jax.random.split(jax.random.PRNGKey(seed), episodes)

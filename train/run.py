@@ -40,6 +40,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from typing import Any, Dict, List, Optional
@@ -178,6 +179,25 @@ def _format(m: Dict[str, float]) -> str:
              f"{m['eval/return']:.1f}" if "eval/success" in m else ""))
 
 
+RUN_OUTPUTS = ("checkpoints", "exports", "export", "tb", "metrics.jsonl", "config.json")
+
+
+def _clear_earlier_run(out: str) -> None:
+  """A fresh run (no --resume) into the folder of an earlier one replaces it: its checkpoints,
+  exports, TensorBoard events and metrics go, so that they cannot mix with the new run's."""
+  found = [n for n in RUN_OUTPUTS if os.path.exists(os.path.join(out, n))]
+  if not found:
+    return
+  print(f"{out} holds an earlier run ({', '.join(found)}): replacing it (use --resume to "
+        "continue it instead)", flush=True)
+  for n in found:
+    path = os.path.join(out, n)
+    if os.path.isdir(path):
+      shutil.rmtree(path)
+    else:
+      os.remove(path)
+
+
 def _truncate_metrics(path: str, max_step: int) -> None:
   """Drops metrics lines written after the checkpoint being resumed from."""
   if not os.path.exists(path):
@@ -201,7 +221,12 @@ def main(argv: Optional[List[str]] = None) -> int:
     devices = parallel.resolve_devices(args.devices)
   except ValueError as e:
     raise SystemExit(f"error: {e}") from None
-  os.makedirs(args.out, exist_ok=True)
+  try:
+    os.makedirs(args.out, exist_ok=True)
+  except OSError as e:
+    raise SystemExit(f"error: --out {args.out}: {e.strerror}") from None
+  if is_main and not args.resume:
+    _clear_earlier_run(args.out)
   config_dict = ppo_lib.config_to_dict(cfg)
   if is_main:
     with open(os.path.join(args.out, "config.json"), "w") as f:
@@ -227,8 +252,6 @@ def main(argv: Optional[List[str]] = None) -> int:
       _truncate_metrics(metrics_path, step)
     print(f"resumed from {args.out}/checkpoints/{step} "
           f"(update {int(initial_state.update_steps)})", flush=True)
-  elif is_main and os.path.exists(metrics_path):
-    os.remove(metrics_path)
 
   from tensorboardX import SummaryWriter  # pylint: disable=g-import-not-at-top
   writer = SummaryWriter(os.path.join(args.out, "tb")) if is_main else None

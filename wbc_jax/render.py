@@ -35,6 +35,29 @@ def frame(renderer: mujoco.Renderer, m: mujoco.MjModel, d: mujoco.MjData):
   return renderer.render().copy()
 
 
+def check_video_writer() -> None:
+  """Raises RuntimeError (one line) unless `write_video` has a way to write: mediapy with an
+  ffmpeg program, or imageio with the ffmpeg binary that imageio-ffmpeg bundles."""
+  _writer()
+
+
+def _writer():
+  try:
+    import mediapy  # pylint: disable=g-import-not-at-top
+  except ImportError:
+    mediapy = None
+  if mediapy is not None and mediapy.video_is_available():
+    return lambda path, frames, fps: mediapy.write_video(path, frames, fps=fps)
+  try:
+    import imageio.v2 as imageio  # pylint: disable=g-import-not-at-top
+    import imageio_ffmpeg  # pylint: disable=g-import-not-at-top
+    imageio_ffmpeg.get_ffmpeg_exe()  # RuntimeError when it has no binary for this platform
+  except (ImportError, RuntimeError) as e:
+    raise RuntimeError("writing a video needs mediapy and ffmpeg, or imageio with "
+                       f"imageio-ffmpeg: {_INSTALL}") from e
+  return lambda path, frames, fps: imageio.mimwrite(path, frames, fps=fps)
+
+
 def write_video(path, frames, fps=30) -> None:
   """Writes `frames` ((H, W, 3) uint8 each) as a video at `path`.
 
@@ -42,21 +65,6 @@ def write_video(path, frames, fps=30) -> None:
   otherwise with imageio and the ffmpeg binary that imageio-ffmpeg bundles.
 
   Raises:
-    RuntimeError: neither is usable (no mediapy with an ffmpeg program, no imageio with
-      imageio-ffmpeg).
+    RuntimeError: neither is usable (see `check_video_writer`).
   """
-  try:
-    import mediapy
-  except ImportError:
-    mediapy = None
-  if mediapy is not None and mediapy.video_is_available():
-    mediapy.write_video(path, frames, fps=fps)
-    return
-  try:
-    import imageio.v2 as imageio
-    import imageio_ffmpeg
-    imageio_ffmpeg.get_ffmpeg_exe()  # RuntimeError when it has no binary for this platform
-  except (ImportError, RuntimeError) as e:
-    raise RuntimeError(f"writing {path} needs mediapy and ffmpeg, or imageio with imageio-ffmpeg: "
-                       f"{_INSTALL}") from e
-  imageio.mimwrite(path, frames, fps=fps)
+  _writer()(path, frames, fps)

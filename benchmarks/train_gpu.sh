@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Large-batch BOR on Kangaroo on one GPU: evaluation success against training time, the time to
+# the first update with a warm compilation cache, and training against the env alone at the same
+# batch (docs/results.md, "Training throughput").
+#   OUT=/tmp/out bash benchmarks/train_gpu.sh
+set -u
+OUT=${OUT:-/tmp/train_gpu}
+mkdir -p "$OUT"
+A="num_envs=8192,unroll_length=16,num_minibatches=16,num_updates_per_batch=8"
+sets() { echo "$1" | tr ',' '\n' | sed 's/^/--set /' | tr '\n' ' '; }
+nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null
+quiet() { grep -v "Failed to import"; }
+python3 benchmarks/time_to_success.py --robot kangaroo --num-timesteps 6000000 --num-evals 7 \
+  --timeout 170 --out "$OUT/tts" --config "A:$A" 2>&1 | quiet | tail -3
+# The same programs again: the persistent cache holds them now.
+python3 -m train.run --robot kangaroo --out /tmp/train_gpu_warm --num-timesteps 131072 $(sets "$A") \
+  2>&1 | grep -E "first update|^update" | head -2
+python3 benchmarks/train_throughput.py --robot kangaroo --num-envs 8192 --updates 3 \
+  $(sets "${A#num_envs=8192,}") --out "$OUT/throughput.md" 2>&1 | quiet | tail -5
+python3 benchmarks/time_to_success.py --robot kangaroo --num-timesteps 6000000 --num-evals 7 \
+  --timeout 150 --out "$OUT/tts2" --config "A_lr1e3:$A,learning_rate=1e-3" 2>&1 | quiet | tail -3
+for f in "$OUT"/tts*/*.log; do echo "== $f"; grep -v "^update" "$f" | quiet | tail -4; grep "^update" "$f" | sed -n '1p;$p'; done
+rm -rf "$OUT"/tts*/*/checkpoints "$OUT"/tts*/*/exports "$OUT"/tts*/*/tb "$OUT"/tts*/*/export
+rm -f "$OUT"/tts*/*.log "$OUT"/tts*/rows.jsonl "$OUT"/tts*/*/config.json
