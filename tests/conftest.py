@@ -60,16 +60,16 @@ def _random_qps(n, m, p, count, seed=0):
   return [np.stack(a) for a in zip(*[_random_qp(n, m, p, rng) for _ in range(count)])]
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def standing():
   return _standing
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def cast():
   return _cast
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def random_qps():
   return _random_qps

@@ -33,7 +33,7 @@ from flax import serialization
 pytestmark = pytest.mark.slow
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TIMEOUT_S = 480  # measured 45 s for the whole module on a 2-core CPU (105 s on a loaded one)
+TIMEOUT_S = 480  # measured 35 s for the whole module on a 2-core CPU (105 s on a loaded one)
 UPDATES = 2
 NUM_ENVS = 4
 UNROLL = 8
