@@ -272,7 +272,7 @@ def test_mbc_sees_only_its_filtered_state_on_the_nominal_model(env_beta1, mbc_be
                       lambda self, dyn, refs, mu=None: (
                           controlled.append((made[id(dyn)], mu is None)),
                           tick_controller(self, dyn, refs, mu))[1])
-  jax.eval_shape(mbc._step, s)
+  jax.eval_shape(mbc.step, s, None)
   # The substep (traced once by its fori_loop) plans and controls on the filtered state; the
   # end of the step plans on it again.
   assert planned == [(True, False), (True, False)]

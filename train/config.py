@@ -104,7 +104,7 @@ def _set(cfg: Any, path: Sequence[str], value: Any, key: str) -> Any:
         raise ConfigError(f"{key}: {name} takes one name after it")
       table[rest[0]] = value
     else:
-      table = _parse_table(value, key)
+      table = parse_pairs(value, key) if isinstance(value, str) else value
     new = pairs(table, field.metadata["keys"], ".".join(key.split(".")[:len(key.split(".")) - len(rest)]))
   elif rest:
     derived = field.metadata.get("derived", {})
@@ -123,22 +123,22 @@ def _set(cfg: Any, path: Sequence[str], value: Any, key: str) -> Any:
     raise ConfigError(f"{key}={value!r}: {e}") from None
 
 
-def _parse_table(value: Any, key: str):
-  if isinstance(value, str):
-    text = value.strip()
-    if text.startswith("{") or text.startswith("["):
-      try:
-        return json.loads(text)
-      except ValueError:
-        raise ConfigError(f"{key}: {value!r} is not JSON") from None
-    out = []
-    for item in (t for t in text.split(";") if t.strip()):
-      n, sep, v = item.partition("=")
-      if not sep:
-        raise ConfigError(f"{key}: expected name=value[;name=value], got {item!r}")
-      out.append((n.strip(), v))
-    return out
-  return value
+def parse_pairs(text: str, key: str, sep: str = ";") -> list:
+  """"name=value<sep>name=value" as [(name, value), ...] (a JSON mapping or list also works).
+
+  Raises:
+    ConfigError: an item is not name=value, or the JSON does not parse.
+  """
+  text = text.strip()
+  if text.startswith("{") or text.startswith("["):
+    return _json(text, key)
+  out = []
+  for item in (t for t in text.split(sep) if t.strip()):
+    n, eq, v = item.partition("=")
+    if not eq:
+      raise ConfigError(f"{key}: expected name=value pairs, got {item!r}")
+    out.append((n.strip(), v))
+  return out
 
 
 def coerce(value: Any, hint: Any, current: Any, key: str) -> Any:

@@ -88,7 +88,14 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
   ts = (ppo.place(initial_state) if initial_state is not None
         else ppo.init(jax.random.PRNGKey(cfg.seed)))
   reset_key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), int(ts.update_steps))
-  rs = ppo.reset(reset_key)
+  # The two halves of an update compile ahead of time, side by side and beside the envs' reset
+  # (XLA compiles off the GIL); on one device from the reset's shapes, before it has run.
+  if ppo.mesh is None:
+    compiles = start_compiles(ppo, ts, jax.eval_shape(ppo.reset, reset_key))
+    rs = ppo.reset(reset_key)
+  else:
+    rs = ppo.reset(reset_key)
+    compiles = start_compiles(ppo, ts, rs)
   tracker = EpisodeTracker()
   history = []
   last_saved = int(ts.update_steps)
@@ -113,8 +120,7 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
     out["time/first_eval_compile_s"] = evaluator.compile_s
     return out
 
-  # The two halves of an update compile ahead of time, side by side (XLA compiles off the GIL).
-  rollout_c, update_c = compile_steps(ppo, ts, rs)
+  rollout_c, update_c = (c.compiled() for c in compiles)
   compile_s = time.perf_counter() - t_start
   if marks and marks[0] == 0:
     marks.pop(0)
@@ -199,12 +205,18 @@ class _BackgroundCompile:
     return self._result
 
 
-def compile_steps(ppo: ppo_lib.PPO, ts: ppo_lib.TrainingState, rs: ppo_lib.RolloutState):
-  """`ppo.rollout_step` and `ppo.update_step` compiled for these states, on two threads."""
+def start_compiles(ppo: ppo_lib.PPO, ts: ppo_lib.TrainingState, rs: ppo_lib.RolloutState):
+  """Background compiles of `ppo.rollout_step` and `ppo.update_step` for these states (`rs`
+  may be its `jax.eval_shape`); `.compiled()` waits for each."""
   rollout_shape = jax.eval_shape(ppo.rollout_step, ts, rs)
-  update = _BackgroundCompile(ppo.update_step, ts, rollout_shape[0], rollout_shape[2])
-  rollout = ppo.rollout_step.lower(ts, rs).compile()
-  return rollout, update.compiled()
+  return (_BackgroundCompile(ppo.rollout_step, ts, rs),
+          _BackgroundCompile(ppo.update_step, ts, rollout_shape[0], rollout_shape[2]))
+
+
+def compile_steps(ppo: ppo_lib.PPO, ts: ppo_lib.TrainingState, rs: ppo_lib.RolloutState):
+  """`ppo.rollout_step` and `ppo.update_step` compiled for these states, side by side."""
+  rollout, update = start_compiles(ppo, ts, rs)
+  return rollout.compiled(), update.compiled()
 
 
 def make_policy(ppo: ppo_lib.PPO, ts: ppo_lib.TrainingState, deterministic: bool = True):

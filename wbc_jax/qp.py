@@ -44,12 +44,12 @@ SOLVERS = ("auto", "qpax", "dense", "pallas")
 def resolve_solver(solver: str, dtype=jnp.float32, backend: str | None = None) -> str:
   """The solver "auto" stands for:
 
-  * on a GPU, the fused kernel ("pallas") for float32, 1.8-2.7x faster than qpax
-    (docs/results.md), and "qpax" in other precisions (the kernel is float32);
-  * on a CPU, "dense": the same Mehrotra iteration as qpax, in XLA. In float32 it is 12-70x more
-    accurate than qpax, whose √ε slack floor caps it (`dense_ip.slack_floor`; max torque error on
-    200 walking states 1.4e-5 / 8.5e-5 / 4.8e-5 against 1.2e-4 / 1.02e-3 / 7.2e-4 for Kangaroo /
-    H1-2 / Bruce), for 0.1-0.3 ms more per single solve (0.72-0.84 against 0.53-0.60 ms). It also
+  * on a GPU, the fused kernel ("pallas") for float32, faster than qpax (docs/results.md, "The
+    fused kernel against qpax"), and "qpax" in other precisions (the kernel is float32);
+  * on a CPU, "dense": the same Mehrotra iteration as qpax, in XLA. In float32 it is about an
+    order of magnitude more accurate than qpax, whose √ε slack floor caps it
+    (`dense_ip.slack_floor`; docs/results.md, "The slack floor"), for a fraction of a millisecond
+    more per single solve. It also
     calls no LAPACK: jaxlib's CPU LAPACK kernels (qpax's Cholesky and triangular solves) split a
     large batch over the host thread pool and block a pool thread meanwhile, so two such batches
     at once (the env's base and oracle QPs) can deadlock a small pool (seen on 2 cores with

@@ -121,13 +121,8 @@ def parse_wbc_overrides(text: str) -> tuple:
   Raises:
     ValueError: an item is not name=value, or a name or value `EnvConfig` rejects.
   """
-  items = []
-  for item in (t for t in text.split(",") if t.strip()):
-    name, sep, value = item.partition("=")
-    if not sep:
-      raise ValueError(f"WBC overrides are name=value pairs, got {item!r}")
-    items.append((name.strip(), value))
-  return config_lib.pairs(items, WBC_FIELDS, "EnvConfig.wbc_overrides")
+  what = "EnvConfig.wbc_overrides"
+  return config_lib.pairs(config_lib.parse_pairs(text, what, sep=","), WBC_FIELDS, what)
 
 
 class BipedEnv:
