@@ -44,8 +44,8 @@ def physics(model, d):
 
 def bench(robot: str, batch: int, repeats: int, solver: str = "qpax", iterations=None,
           contact_model=None):
-  env = biped.BipedEnv(robot, biped.EnvConfig(beta=1.0, qp_solver=solver,
-                                              qp_iterations=iterations, contact_model=contact_model))
+  env = biped.BipedEnv(robot, biped.EnvConfig(beta=1.0, qp_solver=solver, qp_iterations=iterations,
+                                              contact_model=contact_model))
   keys = jax.random.split(jax.random.PRNGKey(0), batch)
   reset = jax.jit(jax.vmap(env.reset))
   state = jax.block_until_ready(reset(keys))

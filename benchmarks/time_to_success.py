@@ -34,7 +34,8 @@ def run(name: str, sets: List[str], args) -> Dict[str, Any]:
   t0 = time.perf_counter()
   with open(os.path.join(args.out, f"{name}.log"), "w") as log:
     try:
-      rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, timeout=args.timeout).returncode
+      rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT,
+                          timeout=args.timeout).returncode
     except subprocess.TimeoutExpired:
       rc = "timeout"
   wall = time.perf_counter() - t0

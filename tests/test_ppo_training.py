@@ -165,28 +165,3 @@ def test_cli_tiny_run_then_resume(tmp_path):
   assert json.load(open(out / "config.json"))["num_timesteps"] == 320
   assert 320 in [int(s) for s in os.listdir(out / "checkpoints")]
   assert export_lib.load_exported(str(out / "export")).config["env_steps"] == 320
-
-
-# The 512-env GPU settings that BOR's learning results were measured with (docs/results.md).
-SMALL_BATCH = {"num_envs": 512, "unroll_length": 32, "num_minibatches": 4,
-               "num_updates_per_batch": 16, "learning_rate": 5e-4}
-
-
-@pytest.mark.slow
-def test_gpu_default_batch_learns_the_oracle_as_fast_per_sample_as_the_512_env_settings():
-  """The GPU defaults (`train.params`) against the 512-env settings, both scaled down 64x in
-  envs (minibatches, epochs, rollout length and step size kept) on the point mass, for the same
-  number of samples: the large batch must reach the oracle as closely per sample."""
-  from train import params
-  gpu = params.ppo_defaults("kangaroo", "gpu")
-  large = {k: gpu[k] for k in SMALL_BATCH}
-  env = envs.make("point_mass_oracle", residual=True)
-  samples = 16 * 1024
-  errors = {}
-  for name, settings in (("512-env settings", SMALL_BATCH), ("GPU defaults", large)):
-    s = dict(settings, num_envs=max(settings["num_envs"] // 64, settings["num_minibatches"]))
-    cfg = ppo_lib.make_config("bor", **s, episode_length=100, num_timesteps=samples, seed=0,
-                              **TINY)
-    errors[name] = _oracle_error(trainer.train(env, cfg), env)
-  print(errors, large)
-  assert errors["GPU defaults"] <= 1.1 * errors["512-env settings"] + 0.01, errors

@@ -97,6 +97,9 @@ def _set(cfg: Any, path: Sequence[str], value: Any, key: str) -> Any:
                       f"(fields: {', '.join(sorted(fields))})")
   field = fields[name]
   current = getattr(cfg, name)
+  parts = key.split(".")
+  outer = parts[:len(parts) - len(path)]  # the dotted path of `cfg` itself
+  here = ".".join(outer + [name])
   if "keys" in field.metadata:
     table = dict(current)
     if rest:
@@ -105,12 +108,11 @@ def _set(cfg: Any, path: Sequence[str], value: Any, key: str) -> Any:
       table[rest[0]] = value
     else:
       table = parse_pairs(value, key) if isinstance(value, str) else value
-    new = pairs(table, field.metadata["keys"], ".".join(key.split(".")[:len(key.split(".")) - len(rest)]))
+    new = pairs(table, field.metadata["keys"], here)
   elif rest:
     derived = field.metadata.get("derived", {})
     if rest[0] in derived and len(rest) == 1:
-      raise ConfigError(f"{key} follows {'.'.join(key.split('.')[:-len(path)] + [derived[rest[0]]])}"
-                        f"; set that instead")
+      raise ConfigError(f"{key} follows {'.'.join(outer + [derived[rest[0]]])}; set that instead")
     new = _set(current, rest, value, key)
   else:
     hint = typing.get_type_hints(type(cfg)).get(name, Any)

@@ -63,7 +63,8 @@ def export_settings(config: Dict[str, Any]) -> Dict[str, Any]:
 
 
 def export_policy(directory: str, networks: networks_lib.PPONetworks, policy_params: Any,
-                  state_statistics: networks_lib.RunningStatistics, normalize_observations: bool = True,
+                  state_statistics: networks_lib.RunningStatistics,
+                  normalize_observations: bool = True,
                   extra_config: Dict[str, Any] | None = None) -> None:
   """Writes `directory/params.msgpack` and `directory/config.json`.
 
@@ -123,7 +124,8 @@ def load_exported(directory: str) -> ExportedPolicy:
   def policy_fn(carry, obs):
     if isinstance(obs, dict):
       obs = obs["state"]
-    carry, mean, _ = actor.apply(params, carry, networks_lib.normalize(stats, obs, net_cfg.obs_clip))
+    obs = networks_lib.normalize(stats, obs, net_cfg.obs_clip)
+    carry, mean, _ = actor.apply(params, carry, obs)
     return carry, mean
 
   def init(batch_shape: Tuple[int, ...] = ()) -> Any:

@@ -16,8 +16,8 @@ are C MuJoCo's (`mujoco.mj_step` in place of `mjx.step`):
 * the base torque τ_b,t+1 from the noisy state seen Δt_delay substeps before the tick, on the
   *nominal* model (`wbc_jax.dynamics.from_mujoco`, then the env's own jitted planner and WBC);
 * the random streams of the env, through the same tick functions (`Tick.first_clock`,
-  `next_clock`, `observe`) and `train.envs.randomize.sample_params`. Episode i of seed s uses key i of
-  `jax.random.split(jax.random.PRNGKey(s), episodes)`, as `train.evaluate` does.
+  `next_clock`, `observe`) and `train.envs.randomize.sample_params`. Episode i of seed s uses
+  key i of `jax.random.split(jax.random.PRNGKey(s), episodes)`, as `train.evaluate` does.
 
 The C and MJX physics differ slightly, so trajectories drift apart; the statistics (success
 rate, tracking) are what agree. One episode prints the walking CLI's JSON

@@ -8,7 +8,7 @@ episode the same way, and differ only in how they step the physics and compute t
     ... engine: 5 substeps of α·τ at 1 kHz, keeping the true state Δt_delay before the tick ...
     qpos_n, qvel_n = tick.observe(clock.k_noise, q_obs, v_obs)   # Table I sensor noise
     ... engine: dyn_true (true model, true state), dyn_base (nominal model, noisy state) ...
-    out = tick(clock, planner, dyn_true, dyn_base, ...)          # planner, τ_b, α, Δt, τ*, reward
+    out = tick(clock, planner, dyn_true, dyn_base, ...)    # planner, τ_b, α, Δt, τ*, reward
     info = out.info(clock, tau)
 
 Everything here is pure JAX on single-env arrays; the engines jit it.
