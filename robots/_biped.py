@@ -1,7 +1,7 @@
 """A parametric serial-chain biped authored with `mujoco.MjSpec`.
 
-Each robot module (`kangaroo.py`, `h1_2.py`, `bruce.py`) fills a `BipedParams` from the public
-figures in `shared/robots.md`; this module turns it into an MJCF model that MJX runs fast:
+Each robot module (`kangaroo.py`, `h1_2.py`, `bruce.py`) fills a `BipedParams` from its robot's
+public description; this module turns it into an MJCF model that MJX runs fast:
 
 * one free-floating base (the pelvis), a rigid torso (arms lumped into it), two serial legs;
 * torque-controlled `motor` actuators with `ctrlrange` = the torque limits;

@@ -1,6 +1,6 @@
 """Westwood Robotics BRUCE: 5-DoF legs and line feet.
 
-Figures from `shared/robots.md` (its public model and code). The line foot touches the floor at a
+Figures from its public model and code. The line foot touches the floor at a
 toe and a heel point 8.5 cm apart, 2.5 cm below the ankle axis: it has no CoP authority across the
 line, and it cannot resist roll about it (there is no ankle roll joint). Pitch joints turn about -y
 so that the published ranges (hip pitch -0.4..2.5, knee -2.5..0.25) read as flexion positive at the

@@ -1,6 +1,6 @@
 """Unitree H1-2, serial-chain legs, arms lumped into the torso.
 
-Figures from `shared/robots.md` (Unitree's public h1_2 description): leg offsets, link lengths,
+Figures from Unitree's public h1_2 description: leg offsets, link lengths,
 link masses, joint ranges and torque limits. Total 67.4 kg with the arms; the torso carries
 what the legs and pelvis do not.
 """

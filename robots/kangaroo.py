@@ -1,7 +1,7 @@
 """PAL Robotics Kangaroo, serial equivalent of its closed-chain legs (femur and knee linkage
 collapsed to one knee joint).
 
-Figures from `shared/robots.md` (PAL's public serial URDF): offsets, lengths, masses, torques.
+Figures from PAL's public serial URDF: offsets, lengths, masses, torques.
 The serial URDF sums to about 45 kg without arms; the paper's table says 47 kg, so the torso
 carries the difference (arms and electronics lumped in).
 """
