@@ -14,6 +14,7 @@ return (the reward of Table III without R_τ, summed over the episode).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -68,7 +69,6 @@ def evaluate(robot: str, policy: str = "base", beta: float = 1.0, episodes: int 
     residual: the learned policy's action is residual (default: all but the oracle's).
     record_qpos: also return the true qpos of every step ("_qpos") and the env ("_env").
   """
-  import dataclasses  # pylint: disable=g-import-not-at-top
   config = dataclasses.replace(env_config or biped.EnvConfig(), beta=float(beta),
                                episode_seconds=float(seconds))
   env = make_env(robot, policy, config, residual)

@@ -100,7 +100,6 @@ def load_policy(spec: str) -> Policy:
   if missing:
     raise ReplayError(f"--policy {spec!r}: no exported policy there (missing "
                       f"{', '.join(missing)}; train.run writes them to DIR/export/)")
-  from train import export as export_lib  # flax, only for learned policies
   try:
     exported = export_lib.load_exported(d)
     carry = exported.init_carry()
