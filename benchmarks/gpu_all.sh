@@ -35,7 +35,7 @@ case "$PART" in
   bor|il|resrl)
     # Runs under /tmp (checkpoints are large); metrics, config and export are copied to $OUT.
     timeout ${T_RUN:-540} python3 -m train.run --robot kangaroo --method "$PART" --num-envs 512 \
-      --num-timesteps ${STEPS:-3000000} --out "/tmp/runs/$PART" --set num_evals=${EVALS:-2} \
+      --num-timesteps ${STEPS:-3000000} --out "/tmp/runs/$PART" --overwrite --set num_evals=${EVALS:-2} \
       --set checkpoint_every=${CKPT:-46} \
       ${EXTRA:-} > "$OUT/$PART.log" 2>&1
     mkdir -p "$OUT/$PART"
@@ -48,7 +48,7 @@ case "$PART" in
       | tail -${KEEP_EXPORTS:-3} | sed 's|^|exports/|' | xargs -r tar czf "$OUT/$PART/exports.tgz")
     grep "eval@" "$OUT/$PART.log" | cut -c1-60,200-400; tail -2 "$OUT/$PART.log" | cut -c1-300 ;;
   bor_long)
-    RUN=/tmp/runs/bor_long; RESUME=""
+    RUN=/tmp/runs/bor_long; RESUME=--overwrite
     if [ -f .ckpt/bor_long.tgz ]; then
       mkdir -p "$RUN" && tar xzf .ckpt/bor_long.tgz -C "$RUN" && RESUME=--resume
     fi

@@ -27,7 +27,7 @@ from typing import Any, Dict, List
 def run(name: str, sets: List[str], args) -> Dict[str, Any]:
   out = os.path.join(args.out, name)
   cmd = [sys.executable, "-m", "train.run", "--robot", args.robot, "--method", args.method,
-         "--num-timesteps", str(args.num_timesteps), "--out", out,
+         "--num-timesteps", str(args.num_timesteps), "--out", out, "--overwrite",
          "--set", f"num_evals={args.num_evals}", "--set", f"checkpoint_every={10**6}"]
   for s in sets:
     cmd += ["--set", s]

@@ -13,7 +13,7 @@ quiet() { grep -v "Failed to import"; }
 python3 benchmarks/time_to_success.py --robot kangaroo --num-timesteps 6000000 --num-evals 7 \
   --timeout 170 --out "$OUT/tts" --config "A:$A" 2>&1 | quiet | tail -3
 # The same programs again: the persistent cache holds them now.
-python3 -m train.run --robot kangaroo --out /tmp/train_gpu_warm --num-timesteps 131072 $(sets "$A") \
+python3 -m train.run --robot kangaroo --out /tmp/train_gpu_warm --overwrite --num-timesteps 131072 $(sets "$A") \
   2>&1 | grep -E "first update|^update" | head -2
 python3 benchmarks/train_throughput.py --robot kangaroo --num-envs 8192 --updates 3 \
   $(sets "${A#num_envs=8192,}") --out "$OUT/throughput.md" 2>&1 | quiet | tail -5

@@ -84,7 +84,28 @@ def override(cfg: Any, overrides: Mapping[str, Any]) -> Any:
   """
   for key, value in overrides.items():
     cfg = _set(cfg, key.split("."), value, key)
+  validate(cfg)
   return cfg
+
+
+def validate(cfg: Any) -> None:
+  """Runs the `validate()` method (checks between fields) of every dataclass in the tree.
+
+  Raises:
+    ConfigError: one of them fails.
+  """
+  if not dataclasses.is_dataclass(cfg):
+    return
+  for f in dataclasses.fields(cfg):
+    validate(getattr(cfg, f.name))
+  check = getattr(cfg, "validate", None)
+  if callable(check):
+    try:
+      check()
+    except ConfigError:
+      raise
+    except (TypeError, ValueError) as e:
+      raise ConfigError(str(e)) from None
 
 
 def _set(cfg: Any, path: Sequence[str], value: Any, key: str) -> Any:

@@ -51,6 +51,29 @@ class NetworkConfig:
   max_log_std: float = 1.0
   obs_clip: float = 10.0
 
+  def __post_init__(self):
+    if self.policy not in ("lstm", "mlp"):
+      raise ValueError(f"NetworkConfig.policy must be 'lstm' or 'mlp', got {self.policy!r}")
+    for name in ("lstm_sizes", "policy_hidden_sizes", "value_hidden_sizes"):
+      sizes = getattr(self, name)
+      if not all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in sizes):
+        raise ValueError(f"NetworkConfig.{name} must hold integers >= 1, got {sizes!r}")
+    if self.policy == "lstm" and not self.lstm_sizes:
+      raise ValueError("NetworkConfig.lstm_sizes must name at least one layer for an LSTM actor")
+    for name in ("init_log_std", "min_log_std", "max_log_std"):
+      if not math.isfinite(getattr(self, name)):
+        raise ValueError(f"NetworkConfig.{name} must be finite, got {getattr(self, name)!r}")
+    if not (math.isfinite(self.obs_clip) and self.obs_clip > 0):
+      raise ValueError(f"NetworkConfig.obs_clip must be a finite number > 0, got "
+                       f"{self.obs_clip!r}")
+
+
+  def validate(self):
+    """Checks between fields, once all of them are set (`train.config.override` calls it)."""
+    if not self.min_log_std <= self.max_log_std:
+      raise ValueError(f"network.min_log_std={self.min_log_std} exceeds "
+                       f"network.max_log_std={self.max_log_std}")
+
 
 def network_config_from_dict(d: Dict[str, Any]) -> NetworkConfig:
   """Builds a `NetworkConfig` from its `dataclasses.asdict` (lists become tuples)."""

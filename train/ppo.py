@@ -20,6 +20,7 @@ w_sup = 10, `resrl` residual with w_sup = 0 (the env keeps its R_tau reward), `i
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Callable, Dict, Mapping, NamedTuple, Optional, Sequence
 
 from flax import struct
@@ -65,6 +66,8 @@ class PPOConfig:
     normalize_observations: running mean/std normalization of both observations.
     reward_scaling: multiplies rewards in the RL loss (not the logged return).
     checkpoint_every: save a checkpoint every this many updates (and at the end).
+    keep_checkpoints: how many of the newest checkpoints (and their `exports/<step>`) to keep;
+      0 keeps all (e.g. to evaluate a whole learning curve afterwards).
     num_evals: Brax's convention: evaluations of the deterministic policy spread evenly over
       training, the first before any update and the last at the end (0: none, 1: at the end).
     eval_episodes: episodes per evaluation, run batched from fixed keys (the same episodes each
@@ -100,12 +103,44 @@ class PPOConfig:
   normalize_observations: bool = True
   reward_scaling: float = 1.0
   checkpoint_every: int = 50
+  keep_checkpoints: int = 3
   num_evals: int = 0
   eval_episodes: int = 128
   eval_length: int = 0
   seed: int = 0
   network: networks_lib.NetworkConfig = networks_lib.NetworkConfig()
   env: Any = None
+
+  def __post_init__(self):
+    for name in ("num_envs", "num_timesteps", "episode_length", "action_repeat", "unroll_length",
+                 "num_minibatches", "num_updates_per_batch", "checkpoint_every",
+                 "eval_episodes"):
+      value = getattr(self, name)
+      if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"PPOConfig.{name} must be an integer >= 1, got {value!r}")
+    for name in ("num_evals", "eval_length", "keep_checkpoints"):
+      value = getattr(self, name)
+      if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"PPOConfig.{name} must be an integer >= 0, got {value!r}")
+    for name in ("learning_rate", "max_grad_norm", "reward_scaling", "clipping_epsilon"):
+      if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+        raise ValueError(f"PPOConfig.{name} must be a finite number > 0, got "
+                         f"{getattr(self, name)!r}")
+    for name in ("w_rl", "w_sup", "entropy_cost", "value_cost"):
+      if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+        raise ValueError(f"PPOConfig.{name} must be a finite number >= 0, got "
+                         f"{getattr(self, name)!r}")
+    for name in ("discounting", "gae_lambda"):
+      if not 0 <= getattr(self, name) <= 1:
+        raise ValueError(f"PPOConfig.{name} must lie in [0, 1], got {getattr(self, name)!r}")
+
+  def validate(self):
+    """Checks between fields, once all of them are set (`train.config.override` calls it)."""
+    if self.w_rl == 0 and self.w_sup == 0:
+      raise ValueError("w_rl and w_sup are both 0: nothing to train")
+    if self.num_envs % self.num_minibatches:
+      raise ValueError(f"num_minibatches={self.num_minibatches} must divide "
+                       f"num_envs={self.num_envs}")
 
   @property
   def steps_per_update(self) -> int:

@@ -1,7 +1,13 @@
 """Command line training.
 
   python -m train.run --robot NAME --method {bor,or,resrl,il} --num-envs N --num-timesteps T \
-      --seed S --out DIR [--resume] [--beta B] [--set key=value ...]
+      --seed S --out DIR [--resume | --overwrite] [--beta B] [--set key=value ...]
+
+A DIR that holds a run needs --resume (continue from its newest checkpoint that restores: a
+damaged newer one is moved to DIR/checkpoints.damaged/ with a warning, and a metrics line cut
+short by a kill is dropped) or --overwrite (replace it). A resume keeps the robot, the method and
+the networks of the saved run. A loss that is not finite stops training with an error naming the
+update.
 
 Writes into DIR:
   config.json         the resolved `PPOConfig`
@@ -9,7 +15,7 @@ Writes into DIR:
   tb/                 TensorBoard scalars (tensorboardX)
   checkpoints/<step>/ orbax checkpoints every `checkpoint_every` updates and at the end
   export/             params.msgpack + config.json for `train.export.load_exported`
-  exports/<step>/     the same for the policy of every checkpoint (for `train.evaluate
+  exports/<step>/     the same for the policy of every kept checkpoint (for `train.evaluate
                       --checkpoint DIR/exports/<step>`, e.g. to evaluate the learning curve)
 
 `--set` takes any config field, dotted for nested ones (`train.config`): PPO's, the network's, the
@@ -101,7 +107,11 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
   p.add_argument("--num-timesteps", type=int, default=None)
   p.add_argument("--seed", type=int, default=None)
   p.add_argument("--out", required=True, help="run directory")
-  p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+  mode = p.add_mutually_exclusive_group()
+  mode.add_argument("--resume", action="store_true",
+                    help="continue the run in --out from its newest intact checkpoint")
+  mode.add_argument("--overwrite", action="store_true",
+                    help="replace the run that --out holds (without it, such a folder is refused)")
   p.add_argument("--beta", type=float, default=None, help="randomization strength (env kwarg)")
   p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                  help="override any config field (repeatable)")
@@ -139,18 +149,33 @@ def resolve_config(args: argparse.Namespace) -> ppo_lib.PPOConfig:
     overrides[key.strip()] = value
   saved = os.path.join(args.out, "config.json")
   try:
-    if args.resume and os.path.exists(saved):
-      with open(saved) as f:
-        cfg = ppo_lib.config_from_dict(json.load(f))
+    if args.resume:
+      if not os.path.exists(saved):
+        raise SystemExit(f"error: --resume: {args.out} holds no run (no config.json)")
+      try:
+        with open(saved) as f:
+          saved_dict = json.load(f)
+      except (OSError, ValueError) as e:
+        raise SystemExit(f"error: --resume: {saved} does not read as JSON ({e})") from None
+      cfg = ppo_lib.config_from_dict(saved_dict)
       if args.method is not None and args.method != cfg.method:
         raise SystemExit(f"error: --method {args.method} differs from the saved run's "
                          f"{cfg.method}")
       if args.robot != cfg.robot:
         raise SystemExit(f"error: --robot {args.robot} differs from the saved run's {cfg.robot}")
-      return config_lib.override(cfg, overrides)
+      new = config_lib.override(cfg, overrides)
+      for name in RESUME_FIXED:
+        if getattr(new, name) != getattr(cfg, name):
+          raise SystemExit(f"error: --resume cannot change {name} (the checkpoint holds the "
+                           f"saved run's); start a new run in another --out instead")
+      return new
     return default_config(args.robot, args.method or "bor", overrides)
   except config_lib.ConfigError as e:
     raise SystemExit(f"error: {e}") from None
+
+
+# What a checkpoint's state is built from: a resume keeps them.
+RESUME_FIXED = ("robot", "method", "residual", "network", "normalize_observations")
 
 
 def default_config(robot: str, method: str, overrides: Dict[str, Any]) -> ppo_lib.PPOConfig:
@@ -182,14 +207,18 @@ def _format(m: Dict[str, float]) -> str:
 RUN_OUTPUTS = ("checkpoints", "exports", "export", "tb", "metrics.jsonl", "config.json")
 
 
+def _earlier_run(out: str) -> List[str]:
+  """What of a run `out` holds (names of `RUN_OUTPUTS`)."""
+  return [n for n in RUN_OUTPUTS if os.path.exists(os.path.join(out, n))]
+
+
 def _clear_earlier_run(out: str) -> None:
-  """A fresh run (no --resume) into the folder of an earlier one replaces it: its checkpoints,
-  exports, TensorBoard events and metrics go, so that they cannot mix with the new run's."""
-  found = [n for n in RUN_OUTPUTS if os.path.exists(os.path.join(out, n))]
+  """`--overwrite`: the earlier run in `out` goes (its checkpoints, exports, TensorBoard events
+  and metrics), so that nothing of it can mix with the new run's."""
+  found = _earlier_run(out)
   if not found:
     return
-  print(f"{out} holds an earlier run ({', '.join(found)}): replacing it (use --resume to "
-        "continue it instead)", flush=True)
+  print(f"--overwrite: replacing the earlier run in {out} ({', '.join(found)})", flush=True)
   for n in found:
     path = os.path.join(out, n)
     if os.path.isdir(path):
@@ -199,13 +228,37 @@ def _clear_earlier_run(out: str) -> None:
 
 
 def _truncate_metrics(path: str, max_step: int) -> None:
-  """Drops metrics lines written after the checkpoint being resumed from."""
+  """Drops metrics lines written after the checkpoint being resumed from, and lines that do not
+  parse (a line cut short by a kill), with a warning."""
   if not os.path.exists(path):
     return
+  kept, torn = [], 0
   with open(path) as f:
-    lines = [l for l in f if l.strip() and json.loads(l)["env_steps"] <= max_step]
+    for line in f:
+      if not line.strip():
+        continue
+      try:
+        row = json.loads(line)
+        step = int(row["env_steps"])
+      except (ValueError, KeyError, TypeError):
+        torn += 1
+        continue
+      if step <= max_step:
+        kept.append(line if line.endswith("\n") else line + "\n")
+  if torn:
+    print(f"warning: dropped {torn} unreadable line(s) of {path}", file=sys.stderr, flush=True)
   with open(path, "w") as f:
-    f.writelines(lines)
+    f.writelines(kept)
+
+
+def _prune_exports(out: str, keep) -> None:
+  """`exports/<step>` follows the checkpoints' retention: only the kept steps' policies stay."""
+  root = os.path.join(out, "exports")
+  if not os.path.isdir(root):
+    return
+  for name in os.listdir(root):
+    if name.isdigit() and int(name) not in keep:
+      shutil.rmtree(os.path.join(root, name), ignore_errors=True)
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -226,6 +279,10 @@ def main(argv: Optional[List[str]] = None) -> int:
   except OSError as e:
     raise SystemExit(f"error: --out {args.out}: {e.strerror}") from None
   if is_main and not args.resume:
+    found = _earlier_run(args.out)
+    if found and not args.overwrite:
+      raise SystemExit(f"error: --out {args.out} holds a run ({', '.join(found)}); pass "
+                       "--resume to continue it or --overwrite to replace it")
     _clear_earlier_run(args.out)
   config_dict = ppo_lib.config_to_dict(cfg)
   if is_main:
@@ -244,14 +301,23 @@ def main(argv: Optional[List[str]] = None) -> int:
     raise SystemExit(f"error: {e}") from None
   initial_state = None
   metrics_path = os.path.join(args.out, "metrics.jsonl")
-  if args.resume and checkpoint.latest_step(args.out) is not None:
+  if args.resume and checkpoint.steps(args.out):
     target = ppo.init(jax.random.PRNGKey(cfg.seed))
-    initial_state, _ = checkpoint.restore(args.out, target)
-    step = int(initial_state.env_steps)
+    try:
+      initial_state, _, step = checkpoint.restore_intact(args.out, target)
+    except checkpoint.CheckpointError as e:
+      raise SystemExit(f"error: --resume: {e}") from None
     if is_main:
       _truncate_metrics(metrics_path, step)
+      _prune_exports(args.out, set(checkpoint.steps(args.out)))
     print(f"resumed from {args.out}/checkpoints/{step} "
           f"(update {int(initial_state.update_steps)})", flush=True)
+  elif args.resume:
+    print(f"{args.out} holds no checkpoint yet: starting it from the beginning with its saved "
+          "config", flush=True)
+    if is_main:
+      _truncate_metrics(metrics_path, 0)
+      shutil.rmtree(os.path.join(args.out, "exports"), ignore_errors=True)
 
   from tensorboardX import SummaryWriter  # pylint: disable=g-import-not-at-top
   writer = SummaryWriter(os.path.join(args.out, "tb")) if is_main else None
@@ -283,9 +349,10 @@ def main(argv: Optional[List[str]] = None) -> int:
                       "env": export_lib.policy_settings(getattr(env, "unwrapped", env))})
 
   def save(ts) -> None:
-    checkpoint.save(args.out, ts, config_dict)
+    checkpoint.save(args.out, ts, config_dict, max_to_keep=cfg.keep_checkpoints or None)
     if is_main:  # the policy alone (a few MB), for evaluating the learning curve afterwards
       export(ts, os.path.join(args.out, "exports", str(int(ts.env_steps))))
+      _prune_exports(args.out, set(checkpoint.steps(args.out)))
 
   if is_main:
     where = (f" on {len(devices)} devices ({jax.process_count()} process(es) x "
@@ -296,6 +363,11 @@ def main(argv: Optional[List[str]] = None) -> int:
   try:
     result = trainer.train(env, cfg, initial_state=initial_state, progress_fn=progress,
                            checkpoint_fn=save, ppo=ppo)
+  except trainer.NonFiniteLossError as e:
+    last = checkpoint.steps(args.out)
+    raise SystemExit(f"error: {e}; "
+                     + (f"the newest checkpoint is {args.out}/checkpoints/{last[-1]}" if last
+                        else "no checkpoint was written")) from None
   finally:
     if is_main:
       metrics_file.close()

@@ -10,6 +10,7 @@ first update) and `time/wall_s` (since `train` started). `steps_per_second` coun
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from typing import Callable, Dict, NamedTuple, Optional
@@ -57,6 +58,10 @@ class EpisodeTracker:
     return out
 
 
+class NonFiniteLossError(FloatingPointError):
+  """An update's loss is not finite: training stops there (the state is not saved)."""
+
+
 class TrainResult(NamedTuple):
   """Output of `train`: the final state, the PPO functions and every update's metrics."""
   training_state: ppo_lib.TrainingState
@@ -77,6 +82,7 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
     initial_state: a restored `TrainingState` to continue from (envs are reset).
     progress_fn: called after every update with (env_steps, metrics of that update).
     checkpoint_fn: called with the state every `cfg.checkpoint_every` updates and at the end.
+      An update whose loss is not finite raises `NonFiniteLossError` before it is saved.
     ppo: reuse a `train.ppo.make_ppo(env, cfg)` (saves a compile); pass
       `make_ppo(env, cfg, devices)` to train data-parallel.
 
@@ -161,6 +167,11 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
     history.append(metrics)
     if progress_fn is not None:
       progress_fn(steps, metrics)
+    bad = {k: v for k, v in metrics.items() if k.startswith("loss/") and not math.isfinite(v)}
+    if bad:
+      raise NonFiniteLossError(
+          f"non-finite loss at update {metrics['update']} (env step {steps:,}): "
+          + ", ".join(f"{k}={v}" for k, v in sorted(bad.items())))
     if checkpoint_fn is not None and int(ts.update_steps) % cfg.checkpoint_every == 0:
       checkpoint_fn(ts)
       last_saved = int(ts.update_steps)
