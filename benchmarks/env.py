@@ -19,10 +19,10 @@ import time
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
 
 import mjx_dcm
 from train.envs import biped
+from wbc_jax.mjx_import import mjx
 
 
 def timed(f, *args, repeats=5):

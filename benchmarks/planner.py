@@ -80,7 +80,7 @@ def bench_planner(robot, batch: int, ticks: int, repeats: int, seed: int = 0):
 
 def bench_physics(robot, batch: int, ticks: int, repeats: int):
   """Seconds per batched `mjx.step` (steady state) and compile seconds."""
-  from mujoco import mjx
+  from wbc_jax.mjx_import import mjx  # pylint: disable=g-import-not-at-top
 
   model = mjx.put_model(robot.mj_model)
   data = mjx.make_data(model).replace(qpos=jnp.asarray(robot.home_qpos, jnp.float32))

@@ -344,5 +344,7 @@ def test_wbc_overrides_reach_the_controller_and_the_export_settings():
   with pytest.raises(ValueError, match="name=value"):
     biped.parse_wbc_overrides("k_xi")
   from train import evaluate
-  assert evaluate.main(["--wbc", "foo=1"]) == 2
-  assert evaluate.main(["--wbc", "k_xi=1", "--checkpoint", "nowhere"]) == 2
+  with pytest.raises(SystemExit, match="^error: .*'foo' is not one of"):
+    evaluate.main(["--wbc", "foo=1"])
+  with pytest.raises(SystemExit, match="^error: --wbc applies to scripted policies"):
+    evaluate.main(["--wbc", "k_xi=1", "--checkpoint", "nowhere"])

@@ -125,17 +125,18 @@ def test_zero_residual_export_equals_base_and_residual_reaches_motors(base_repla
     base_replay.with_policy(RP.load_policy(_export(tmp_path / "small", env, obs_size=5)))
 
 
-def test_bad_policy_directory_is_a_clear_error(base_replay, tmp_path, capsys):
+def test_bad_policy_directory_is_a_clear_error(base_replay, tmp_path):
   def fails(*argv):
-    rc = RP.main(["--robot", ROBOT, "--seconds", "0.1", *argv])
-    err = capsys.readouterr().err
-    assert rc == 2 and err.startswith("error: ") and "Traceback" not in err
+    with pytest.raises(SystemExit) as e:
+      RP.main(["--robot", ROBOT, "--seconds", "0.1", *argv])
+    err = str(e.value)
+    assert err.startswith("error: ") and "\n" not in err
     return err
 
   assert "neither" in fails("--policy", str(tmp_path / "missing"))
   empty = tmp_path / "empty"
   empty.mkdir()
-  assert "missing config.json, params.msgpack" in fails("--policy", str(empty))
+  assert "looked for config.json and params.msgpack" in fails("--policy", str(empty))
   # A truncated params file beside a valid config: from a real export.
   env = base_replay.env
   bad = _export(tmp_path / "run" / "export", env)
@@ -155,16 +156,16 @@ def test_bad_policy_directory_is_a_clear_error(base_replay, tmp_path, capsys):
   assert "trained on 'bruce'" in fails("--policy", good)
 
 
-def test_video_without_a_writer_is_a_clear_error(capsys, monkeypatch):
+def test_video_without_a_writer_is_a_clear_error(monkeypatch):
   # Hide both writer libraries, installed or not.
   for mod in ("mediapy", "imageio", "imageio.v2", "imageio_ffmpeg"):
     monkeypatch.setitem(sys.modules, mod, None)
-  rc = RP.main(["--policy", "base", "--robot", ROBOT, "--seconds", "0.1", "--video", "x.mp4"])
-  err = capsys.readouterr().err
-  assert rc == 2 and "--video: writing a video needs mediapy and ffmpeg, or imageio" in err
+  with pytest.raises(SystemExit) as e:
+    RP.main(["--policy", "base", "--robot", ROBOT, "--seconds", "0.1", "--video", "x.mp4"])
+  assert "--video: writing a video needs mediapy and ffmpeg, or imageio" in str(e.value)
 
 
-def test_exports_carry_the_base_controller_they_were_trained_on(tmp_path, capsys):
+def test_exports_carry_the_base_controller_they_were_trained_on(tmp_path):
   """Evaluation and replay rebuild the env with the export's contact model and QP budget."""
   env = biped.BipedEnv(ROBOT, biped.EnvConfig(contact_model="wrench", qp_iterations=15),
                        residual=True)
@@ -197,8 +198,8 @@ def test_exports_carry_the_base_controller_they_were_trained_on(tmp_path, capsys
   with pytest.raises(RP.ReplayError, match="env settings"):
     options(RP.load_policy(d))
   from train import evaluate as EV
-  assert EV.main(["--checkpoint", d, "--episodes", "1"]) == 2
-  assert "env settings" in capsys.readouterr().err
+  with pytest.raises(SystemExit, match="env settings"):
+    EV.main(["--checkpoint", d, "--episodes", "1"])
   # The checkpoint's robot is the default; another one is refused before anything runs.
-  assert EV.main(["--checkpoint", d, "--robot", "bruce", "--episodes", "1"]) == 2
-  assert "trained on 'kangaroo', not 'bruce'" in capsys.readouterr().err
+  with pytest.raises(SystemExit, match="trained on 'kangaroo', not 'bruce'"):
+    EV.main(["--checkpoint", d, "--robot", "bruce", "--episodes", "1"])

@@ -8,3 +8,6 @@
   train.checkpoint orbax checkpoints
   train.run        `python -m train.run --robot NAME --method {bor,or,resrl,il} ...`
 """
+
+# First: imports mujoco.mjx without its notice about the optional warp backend on stdout.
+from wbc_jax import mjx_import  # pylint: disable=unused-import

@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
+import math
 import sys
 import time
 from typing import Optional
@@ -68,7 +68,12 @@ def evaluate(robot: str, policy: str = "base", beta: float = 1.0, episodes: int 
     exported: an `export.ExportedPolicy` for "learned".
     residual: the learned policy's action is residual (default: all but the oracle's).
     record_qpos: also return the true qpos of every step ("_qpos") and the env ("_env").
+
+  Raises:
+    ValueError: fewer than one episode, or a β or episode length that `EnvConfig` rejects.
   """
+  if not episodes >= 1:
+    raise ValueError(f"episodes must be at least 1, got {episodes}")
   config = dataclasses.replace(env_config or biped.EnvConfig(), beta=float(beta),
                                episode_seconds=float(seconds))
   env = make_env(robot, policy, config, residual)
@@ -115,41 +120,51 @@ def main(argv=None) -> int:
                   help="WBC gain overrides for a scripted policy (EnvConfig.wbc_overrides), "
                        "e.g. k_xi=2")
   args = ap.parse_args(argv)
+  # The flags first, before any policy is loaded or anything compiles.
+  if args.episodes < 1:
+    raise SystemExit(f"error: --episodes must be at least 1, got {args.episodes}")
+  if not (math.isfinite(args.seconds) and args.seconds >= biped.CTRL_DT):
+    raise SystemExit(f"error: --seconds must be a finite number >= {biped.CTRL_DT:g} (one "
+                     f"control period), got {args.seconds}")
+  try:
+    biped.EnvConfig(beta=args.beta)  # β within its range
+  except ValueError as e:
+    raise SystemExit(f"error: {e}") from None
+  if args.video:
+    from wbc_jax import render  # pylint: disable=g-import-not-at-top
+    try:
+      render.check_video_writer()
+    except RuntimeError as e:
+      raise SystemExit(f"error: --video: {e}") from None
   kw = {}
   if args.wbc:
     if args.checkpoint:
-      print("error: --wbc applies to scripted policies; a checkpoint's base controller comes "
-            "from its export", file=sys.stderr)
-      return 2
+      raise SystemExit("error: --wbc applies to scripted policies; a checkpoint's base "
+                       "controller comes from its export")
     try:
       kw["env_config"] = biped.EnvConfig(wbc_overrides=biped.parse_wbc_overrides(args.wbc))
     except ValueError as e:
-      print(f"error: {e}", file=sys.stderr)
-      return 2
+      raise SystemExit(f"error: {e}") from None
   policy = args.policy
   robot = args.robot
   trained_steps = None
   if args.checkpoint:
-    path = args.checkpoint
-    if os.path.isdir(os.path.join(path, "export")):
-      path = os.path.join(path, "export")
     try:
-      loaded = export_lib.load_exported(path)
+      loaded = export_lib.load_exported(export_lib.find_export(args.checkpoint))
       exported = loaded.config
+    except FileNotFoundError as e:
+      raise SystemExit(f"error: --checkpoint: {e}") from None
     except (OSError, ValueError, KeyError) as e:
-      print(f"error: cannot load an exported policy from {args.checkpoint}: {e}", file=sys.stderr)
-      return 2
+      raise SystemExit(f"error: cannot load an exported policy from {args.checkpoint}: "
+                       f"{type(e).__name__}: {e}") from None
     exported_robot = exported.get("robot")
     if robot is not None and exported_robot and exported_robot != robot:
-      print(f"error: the checkpoint was trained on {exported_robot!r}, not {robot!r}",
-            file=sys.stderr)
-      return 2
+      raise SystemExit(f"error: the checkpoint was trained on {exported_robot!r}, not {robot!r}")
     robot = robot or exported_robot
     try:  # the base controller the policy was trained on (contact model, QP iterations)
       settings = biped.EnvConfig(**export_lib.export_settings(exported))
     except ValueError as e:
-      print(f"error: {args.checkpoint}: {e}", file=sys.stderr)
-      return 2
+      raise SystemExit(f"error: {args.checkpoint}: {e}") from None
     kw = dict(exported=loaded, residual=exported.get("residual", True), env_config=settings)
     policy = "learned"
     trained_steps = exported.get("env_steps")
@@ -158,8 +173,7 @@ def main(argv=None) -> int:
     out = evaluate(robot, policy, args.beta, args.episodes, args.seed, args.seconds,
                    record_qpos=bool(args.video), **kw)
   except ValueError as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 2
+    raise SystemExit(f"error: {e}") from None
   if args.video:
     _video(args.video, out.pop("_env"), out.pop("_qpos")[0], int(out["survived_s"][0] / 0.005))
     out["video"] = args.video

@@ -22,6 +22,7 @@ import numpy as np
 from train import networks as networks_lib
 
 EXPORT_FORMAT = "train.networks/v1"
+EXPORT_FILES = ("config.json", "params.msgpack")  # what `export_policy` writes
 
 # The env settings that shape the base and oracle torques. Exports written before these were
 # recorded ran with the values of `LEGACY_POLICY_SETTINGS`.
@@ -91,6 +92,26 @@ def export_policy(directory: str, networks: networks_lib.PPONetworks, policy_par
   }
   with open(os.path.join(directory, "config.json"), "w") as f:
     json.dump(config, f, indent=2)
+
+
+def find_export(path: str) -> str:
+  """The export folder that `path` names: `path` itself when it holds an export (the files of
+  `EXPORT_FILES`), else its `export/` (a `train.run` output folder, whose own config.json is the
+  run's configuration, not an export's).
+
+  Raises:
+    FileNotFoundError: neither holds an export (the message names what it looked for).
+  """
+  candidates = (path, os.path.join(path, "export"))
+  for d in candidates:
+    if all(os.path.isfile(os.path.join(d, f)) for f in EXPORT_FILES):
+      return d
+  if not os.path.isdir(path):
+    raise FileNotFoundError(f"{path!r} is not a directory")
+  where = " and in ".join(map(repr, candidates))
+  raise FileNotFoundError(f"no exported policy in {path!r}: looked for "
+                          f"{' and '.join(EXPORT_FILES)} in {where} "
+                          "(train.run writes them to DIR/export/)")
 
 
 class ExportedPolicy(NamedTuple):

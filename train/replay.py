@@ -30,6 +30,7 @@ import argparse
 import copy
 import dataclasses
 import json
+import math
 import os
 import sys
 import time
@@ -77,14 +78,6 @@ class Policy:
   config: Any = dataclasses.field(default_factory=dict)
 
 
-def _export_dir(path: str) -> str:
-  """`path` itself or its `export/`, whichever holds the export's config.json."""
-  for d in (path, os.path.join(path, "export")):
-    if os.path.isfile(os.path.join(d, "config.json")):
-      return d
-  return path
-
-
 def load_policy(spec: str) -> Policy:
   """"base", "oracle", or an export directory (a `train.run` DIR or its `export/`).
 
@@ -95,11 +88,10 @@ def load_policy(spec: str) -> Policy:
     return Policy(spec, residual=spec != "oracle")
   if not os.path.isdir(spec):
     raise ReplayError(f"--policy {spec!r} is neither one of {SCRIPTED} nor a directory")
-  d = _export_dir(spec)
-  missing = [f for f in ("config.json", "params.msgpack") if not os.path.isfile(os.path.join(d, f))]
-  if missing:
-    raise ReplayError(f"--policy {spec!r}: no exported policy there (missing "
-                      f"{', '.join(missing)}; train.run writes them to DIR/export/)")
+  try:
+    d = export_lib.find_export(spec)
+  except FileNotFoundError as e:
+    raise ReplayError(f"--policy: {e}") from None
   try:
     exported = export_lib.load_exported(d)
     carry = exported.init_carry()
@@ -391,14 +383,17 @@ def replay(robot: str, policy: str = "base", beta: float = 1.0, seconds: float =
     mean ± std over episodes of each episode's mean, return without R_τ).
 
   Raises:
-    ReplayError: bad policy, robot/policy mismatch, or no way to write the video.
+    ReplayError: bad policy, robot/policy mismatch, fewer than one episode, or no way to write
+      the video.
   """
-  pol = load_policy(policy)
+  if not episodes >= 1:
+    raise ReplayError(f"episodes must be at least 1, got {episodes}")
   if video:
     try:
       render.check_video_writer()
     except RuntimeError as e:
       raise ReplayError(f"--video: {e}") from None
+  pol = load_policy(policy)
   exported_robot = pol.config.get("robot")
   if exported_robot and exported_robot != robot:
     raise ReplayError(f"the exported policy was trained on {exported_robot!r}, not {robot!r}")
@@ -453,18 +448,26 @@ def main(argv=None) -> int:
   ap.add_argument("--json", action="store_true", help="one line of JSON")
   ap.add_argument("--video", help="mp4 of the first episode (needs mediapy or imageio, and GL)")
   args = ap.parse_args(argv)
-  try:
+  try:  # the flags first, before any policy is loaded or anything compiles
+    if args.episodes < 1:
+      raise ReplayError(f"--episodes must be at least 1, got {args.episodes}")
+    if not (math.isfinite(args.seconds) and args.seconds >= biped.CTRL_DT):
+      raise ReplayError(f"--seconds must be a finite number >= {biped.CTRL_DT:g} (one control "
+                        f"period), got {args.seconds}")
+    biped.EnvConfig(beta=args.beta)  # β within its range
+    if args.video:
+      try:
+        render.check_video_writer()
+      except RuntimeError as e:
+        raise ReplayError(f"--video: {e}") from None
     robot = args.robot
     if robot is None:
       robot = (load_policy(args.policy).config.get("robot")
                if args.policy not in SCRIPTED else None) or "kangaroo"
-    if args.episodes < 1:
-      raise ReplayError("--episodes must be at least 1")
     out = replay(robot, args.policy, args.beta, args.seconds, args.episodes, args.seed,
                  args.video)
   except (ReplayError, ValueError) as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 2
+    raise SystemExit(f"error: {e}") from None
   if args.json or args.episodes == 1:
     print(json.dumps(out) if args.json else json.dumps(out, indent=2))
   else:

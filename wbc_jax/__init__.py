@@ -4,6 +4,8 @@
     tau, diagnostics = wbc_jax.control(dyn, references, wbc_jax.WBCConfig.for_robot(robot))
 """
 
+# First: imports mujoco.mjx without its notice about the optional warp backend on stdout.
+from wbc_jax import mjx_import  # pylint: disable=unused-import
 from wbc_jax.controller import Diagnostics
 from wbc_jax.controller import TaskReferences
 from wbc_jax.controller import WBCConfig

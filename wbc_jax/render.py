@@ -7,6 +7,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import mujoco
 
 _INSTALL = "pip install -e '.[notebook]'"
@@ -36,33 +38,55 @@ def frame(renderer: mujoco.Renderer, m: mujoco.MjModel, d: mujoco.MjData):
 
 
 def check_video_writer() -> None:
-  """Raises RuntimeError (one line) unless `write_video` has a way to write: mediapy with an
-  ffmpeg program, or imageio with the ffmpeg binary that imageio-ffmpeg bundles."""
+  """Raises RuntimeError (one line) unless `write_video` has a way to write: an ffmpeg program
+  (on PATH, or the binary that imageio-ffmpeg bundles) and mediapy or imageio to drive it."""
   _writer()
 
 
+def ffmpeg_program() -> str | None:
+  """The ffmpeg on PATH, else the binary that imageio-ffmpeg bundles; None when neither exists."""
+  path = shutil.which("ffmpeg")
+  if path:
+    return path
+  try:
+    import imageio_ffmpeg  # pylint: disable=g-import-not-at-top
+    return imageio_ffmpeg.get_ffmpeg_exe()  # RuntimeError when it has no binary here
+  except (ImportError, RuntimeError, OSError):
+    return None
+
+
 def _writer():
+  needs = "writing a video needs mediapy and ffmpeg, or imageio with imageio-ffmpeg"
+  program = ffmpeg_program()
+  if program is None:
+    raise RuntimeError(f"{needs} (no ffmpeg on PATH, and imageio-ffmpeg is not installed or has "
+                       f"no binary for this platform): {_INSTALL}")
   try:
     import mediapy  # pylint: disable=g-import-not-at-top
   except ImportError:
     mediapy = None
-  if mediapy is not None and mediapy.video_is_available():
-    return lambda path, frames, fps: mediapy.write_video(path, frames, fps=fps)
+  if mediapy is not None:
+
+    def write(path, frames, fps):
+      if not mediapy.video_is_available():  # no ffmpeg on PATH: imageio-ffmpeg's binary
+        mediapy.set_ffmpeg(program)
+      mediapy.write_video(path, frames, fps=fps)
+
+    return write
   try:
     import imageio.v2 as imageio  # pylint: disable=g-import-not-at-top
-    import imageio_ffmpeg  # pylint: disable=g-import-not-at-top
-    imageio_ffmpeg.get_ffmpeg_exe()  # RuntimeError when it has no binary for this platform
-  except (ImportError, RuntimeError) as e:
-    raise RuntimeError("writing a video needs mediapy and ffmpeg, or imageio with "
-                       f"imageio-ffmpeg: {_INSTALL}") from e
+    import imageio_ffmpeg  # pylint: disable=g-import-not-at-top,unused-import
+  except ImportError:
+    raise RuntimeError(f"{needs} (ffmpeg is at {program}, but neither mediapy nor imageio with "
+                       f"imageio-ffmpeg is installed): {_INSTALL}") from None
   return lambda path, frames, fps: imageio.mimwrite(path, frames, fps=fps)
 
 
 def write_video(path, frames, fps=30) -> None:
   """Writes `frames` ((H, W, 3) uint8 each) as a video at `path`.
 
-  With mediapy when it is installed and finds an ffmpeg program (`mediapy.video_is_available`);
-  otherwise with imageio and the ffmpeg binary that imageio-ffmpeg bundles.
+  With mediapy when it is installed, else with imageio; either runs `ffmpeg_program()`: the
+  ffmpeg on PATH, or the binary that imageio-ffmpeg bundles when there is none.
 
   Raises:
     RuntimeError: neither is usable (see `check_video_writer`).

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import math
 import sys
 import time as _time
 from typing import Sequence
@@ -21,12 +23,34 @@ import robots
 from wbc_jax import render
 from wbc_jax import walking
 
+BACKENDS = ("mujoco", "mjx")
+
 
 def walk(robot_name: str, command: str, seconds: float, backend: str = "mujoco",
          video: str | None = None, planner_overrides=None, wbc_overrides=None) -> dict:
-  robot = robots.load(robot_name)
+  """Walks `robot_name` for `seconds` on the command schedule `command` (see the module).
+
+  A command outside the planner's range is clipped to it, with a logged warning that names the
+  range.
+
+  Raises:
+    ValueError: a malformed or non-finite command, `seconds` under one control period, or an
+      unknown backend.
+    RuntimeError: `video` is set and no video writer is usable (before anything runs).
+    robots.RobotError: an unknown robot.
+  """
+  if not (math.isfinite(seconds) and seconds >= walking.CTRL_DT):
+    raise ValueError(f"seconds must be a finite number >= {walking.CTRL_DT:g} (one control "
+                     f"period), got {seconds}")
+  if backend not in BACKENDS:
+    raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
   schedule = walking.parse_commands(command)
+  if video:
+    render.check_video_writer()
+  robot = robots.load(robot_name)
   ctl = walking.WalkingController.for_robot(robot, planner_overrides, wbc_overrides)
+  for warning in walking.out_of_range_commands(schedule, ctl.planner_cfg):
+    logging.getLogger(__name__).warning("%s", warning)
   frames = [] if video else None
   runner = {"mujoco": walking.run_mujoco, "mjx": walking.run_mjx}[backend]
   t0 = _time.perf_counter()
@@ -45,15 +69,22 @@ def main(argv: Sequence[str] | None = None) -> int:
   ap.add_argument("--robot", required=True, help=", ".join(robots.names()))
   ap.add_argument("--command", default="0.2,0,0", help="VX,VY,WZ[;T2:VX,VY,WZ...]")
   ap.add_argument("--seconds", type=float, default=10.0)
-  ap.add_argument("--backend", choices=("mujoco", "mjx"), default="mujoco")
+  ap.add_argument("--backend", choices=BACKENDS, default="mujoco")
   ap.add_argument("--json", action="store_true", help="print only the JSON")
   ap.add_argument("--video", help="write an mp4 (needs the notebook extra and offscreen GL)")
   args = ap.parse_args(argv)
+  if not (math.isfinite(args.seconds) and args.seconds >= walking.CTRL_DT):
+    raise SystemExit(f"error: --seconds must be a finite number >= {walking.CTRL_DT:g} (one "
+                     f"control period), got {args.seconds}")
+  if args.video:
+    try:
+      render.check_video_writer()
+    except RuntimeError as e:
+      raise SystemExit(f"error: --video: {e}") from None
   try:
     out = walk(args.robot, args.command, args.seconds, args.backend, args.video)
   except (robots.RobotError, ValueError) as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 2
+    raise SystemExit(f"error: {e}") from None
   if args.json:
     print(json.dumps(out))
   else:

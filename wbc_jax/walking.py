@@ -10,6 +10,7 @@ jittable control tick; `run_mujoco` steps C MuJoCo with it (the dynamics pytree 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import NamedTuple
 
 import jax
@@ -32,18 +33,18 @@ def parse_commands(text: str) -> list[tuple[float, np.ndarray]]:
   """"VX,VY,WZ[;T2:VX,VY,WZ...]" -> [(t_start, (3,)), ...] sorted by time.
 
   Raises:
-    ValueError: malformed text.
+    ValueError: malformed text, or a time or velocity that is not a finite number.
   """
   out = []
   for i, part in enumerate(p for p in text.split(";") if p.strip()):
     if ":" in part:
       t, vals = part.split(":", 1)
-      t = float(t)
+      t = _finite(t, f"command segment {part!r}: the start time")
     elif i == 0:
       t, vals = 0.0, part
     else:
       raise ValueError(f"command segment {part!r} needs a start time 'T:VX,VY,WZ'")
-    v = [float(x) for x in vals.split(",")]
+    v = [_finite(x, f"command {vals!r}: each of VX,VY,WZ") for x in vals.split(",")]
     if len(v) != 3:
       raise ValueError(f"command {vals!r} must have three values VX,VY,WZ")
     out.append((t, np.array(v)))
@@ -52,6 +53,36 @@ def parse_commands(text: str) -> list[tuple[float, np.ndarray]]:
   out.sort(key=lambda x: x[0])
   if out[0][0] > 0:
     out.insert(0, (0.0, np.zeros(3)))
+  return out
+
+
+def _finite(text: str, what: str) -> float:
+  try:
+    value = float(text)
+  except ValueError:
+    value = math.nan
+  if not math.isfinite(value):
+    raise ValueError(f"{what} must be a finite number, got {text.strip()!r}")
+  return value
+
+
+def out_of_range_commands(schedule, planner_cfg: mjx_dcm.PlannerConfig) -> list[str]:
+  """Warnings for the commands of `schedule` (`parse_commands`) outside the planner's range.
+
+  The planner clips every command to vx in [min_vx, max_vx], |vy| <= max_vy, |wz| <= max_wz
+  (`mjx_dcm.clip_command`); each warning names the command, that range and the clipped command.
+  """
+  vx_max, vy_max, wz_max = planner_cfg.max_command
+  lo = np.array([planner_cfg.min_vx, -vy_max, -wz_max])
+  hi = np.array([vx_max, vy_max, wz_max])
+  where = (f"vx in [{lo[0]:g}, {hi[0]:g}] m/s, |vy| <= {vy_max:g} m/s, |wz| <= {wz_max:g} rad/s")
+  out = []
+  for t, cmd in schedule:
+    clipped = np.clip(cmd, lo, hi)
+    if np.any(clipped != cmd):
+      out.append(f"command {','.join(f'{c:g}' for c in cmd)} (from t = {t:g} s) is outside the "
+                 f"planner's range ({where}); it walks at "
+                 f"{','.join(f'{c:g}' for c in clipped)} instead")
   return out
 
 

@@ -22,6 +22,7 @@ replanning on the true foot touchdowns); both run the same `wbc_jax` controller,
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Dict, Optional
 
 import jax
@@ -56,7 +57,8 @@ class EnvConfig:
   """Everything the biped env reads (hashable; saved beside checkpoints).
 
   Attributes:
-    beta: randomization level β of Table I (1 in training); sets `randomization.beta`.
+    beta: randomization level β of Table I (1 in training); sets `randomization.beta`, and lies
+      in [0, `randomization.max_beta`) so that every randomized scale factor stays > 0.
     episode_seconds: episode length (10 s in training, 5 s in the paper's evaluation).
     command_period: s between command draws.
     command_fraction: share of the robot's max |vx|, |vy|, |wz| that commands are drawn from.
@@ -97,8 +99,15 @@ class EnvConfig:
 
   def __post_init__(self):
     for name in ("episode_seconds", "command_period", "dcm_termination"):
-      if not getattr(self, name) > 0:
-        raise ValueError(f"EnvConfig.{name} must be > 0, got {getattr(self, name)!r}")
+      if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
+        raise ValueError(f"EnvConfig.{name} must be > 0 and finite, got {getattr(self, name)!r}")
+    if len(self.command_fraction) != 3 or not all(0 <= f <= 1 for f in self.command_fraction):
+      # Beyond 1, draws would leave the planner's range, which clips them.
+      raise ValueError(f"EnvConfig.command_fraction must be three shares in [0, 1] (of the "
+                       f"robot's max vx, vy, wz), got {self.command_fraction!r}")
+    if self.episode_length < 1:
+      raise ValueError(f"EnvConfig.episode_seconds must be at least one control period "
+                       f"({CTRL_DT:g} s), got {self.episode_seconds!r}")
     for name in ("terrain_roughness", "mbc_filter_time_constant"):
       if not getattr(self, name) >= 0:
         raise ValueError(f"EnvConfig.{name} must be >= 0, got {getattr(self, name)!r}")

@@ -19,6 +19,9 @@ Sensor noise (additive, on the state the base policy sees):
     linear velocity N(0, 0.1β) m/s, angular velocity N(0, 0.1β) rad/s,
     joint position N(0, 0.05β) rad, joint velocity N(0, 0.1β) rad/s.
 
+Every scale factor must stay positive, so β lies in [0, `Randomization.max_beta`): [0, 2) for the
+ranges above, where friction loss, damping and floor friction reach 0 at β = 2.
+
 `domain_randomize(model, rng)` is the MuJoCo Playground form (a batched `mjx.Model` and its
 `in_axes`); the env itself keeps the sampled fields in its state (`ModelParams`) so that the true
 model can be rebuilt inside `vmap` and resampled per episode.
@@ -27,11 +30,17 @@ model can be rebuilt inside `vmap` and resampled per episode.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from mujoco import mjx
+
+
+# The multiplicative ranges of Table I: each is a scale factor 1 + β·U(lo, hi) of a quantity that
+# must stay positive (a mass, inertia, friction, damping or motor efficiency), which bounds β.
+SCALED = ("mass", "frictionloss", "damping", "floor_friction", "efficiency")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,11 +62,30 @@ class Randomization:
   noise_joint_vel: float = 0.1
 
   def __post_init__(self):
-    if not self.beta >= 0:
-      raise ValueError(f"beta must be >= 0, got {self.beta}")
+    for name in SCALED:
+      lo, hi = getattr(self, name)
+      if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+        raise ValueError(f"Randomization.{name} must be a finite range (lo, hi) with lo <= hi, "
+                         f"got {getattr(self, name)!r}")
+    beta_max, limiting = self.max_beta
+    if not (math.isfinite(self.beta) and 0 <= self.beta < beta_max):
+      reach = (f" (at β = {beta_max:g} the scale factor 1 + β·lo of {', '.join(limiting)} "
+               "reaches 0)") if limiting else ""
+      raise ValueError(f"beta (β, the randomization strength) must be a finite number in "
+                       f"[0, {beta_max:g}), got {self.beta!r}{reach}")
     lo, hi = self.delay_ms
     if not (0 <= lo <= hi <= 5):
       raise ValueError(f"delay_ms must lie within one 5 ms control period, got {self.delay_ms}")
+
+  @property
+  def max_beta(self) -> tuple[float, tuple[str, ...]]:
+    """(β_max, the ranges that set it): every scale factor 1 + β·U(lo, hi) of `SCALED` stays
+    > 0 for 0 <= β < β_max = min over lo < 0 of 1 / (−lo) (inf when no lo is negative)."""
+    bounds = {name: -1.0 / getattr(self, name)[0] for name in SCALED if getattr(self, name)[0] < 0}
+    if not bounds:
+      return math.inf, ()
+    beta_max = min(bounds.values())
+    return beta_max, tuple(name for name, b in bounds.items() if b == beta_max)
 
 
 class ModelParams(NamedTuple):
