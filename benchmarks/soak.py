@@ -25,6 +25,7 @@ Counted per row (shares are of control steps unless named):
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import sys
@@ -213,14 +214,12 @@ def main(argv=None) -> int:
   for robot in robots:
     for beta in betas:
       rows += soak(robot, beta, policies, learned, args.steps, args.envs, args.chunk, args.seed)
-  if args.out:
-    with open(args.out, "w") as f:
-      f.write(f"Device: {jax.devices()[0].device_kind} · {args.envs} envs\n\n{HEADER}\n")
-      f.write("\n".join(_row(r) for r in rows) + "\n")
-    import json  # pylint: disable=g-import-not-at-top
-    with open(os.path.splitext(args.out)[0] + ".jsonl", "w") as f:
-      for r in rows:
-        f.write(json.dumps(r) + "\n")
+      if args.out:  # after every (robot, β), so that a run cut short keeps what it measured
+        with open(args.out, "w") as f:
+          f.write(f"Device: {jax.devices()[0].device_kind} · {args.envs} envs\n\n{HEADER}\n")
+          f.write("\n".join(_row(r) for r in rows) + "\n")
+        with open(os.path.splitext(args.out)[0] + ".jsonl", "w") as f:
+          f.writelines(json.dumps(r) + "\n" for r in rows)
   return 0
 
 

@@ -11,7 +11,9 @@ sets() { echo "$1" | tr ',' '\n' | sed 's/^/--set /' | tr '\n' ' '; }
 nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null
 quiet() { grep -v "Failed to import"; }
 python3 benchmarks/time_to_success.py --robot kangaroo --num-timesteps 6000000 --num-evals 7 \
-  --timeout 170 --out "$OUT/tts" --config "A:$A" 2>&1 | quiet | tail -3
+  --timeout 170 --out "$OUT/tts" --config "A:$A,checkpoint_every=20" 2>&1 | quiet | tail -3
+# Its policy, for benchmarks/soak.py --learned kangaroo=$OUT/bor_kangaroo_export
+[ -d "$OUT/tts/A/export" ] && cp -r "$OUT/tts/A/export" "$OUT/bor_kangaroo_export"
 # The same programs again: the persistent cache holds them now.
 python3 -m train.run --robot kangaroo --out /tmp/train_gpu_warm --overwrite --num-timesteps 131072 $(sets "$A") \
   2>&1 | grep -E "first update|^update" | head -2
