@@ -165,3 +165,30 @@ def test_cli_tiny_run_then_resume(tmp_path):
   assert json.load(open(out / "config.json"))["num_timesteps"] == 320
   assert 320 in [int(s) for s in os.listdir(out / "checkpoints")]
   assert export_lib.load_exported(str(out / "export")).config["env_steps"] == 320
+
+
+@pytest.mark.slow
+def test_adaptive_learning_rate_holds_the_kl_near_its_target():
+  """rsl_rl's adaptive schedule: at a step size far too large for fixed PPO, it lowers the step
+  size and keeps the clip fraction and the KL far below the fixed schedule's."""
+  env = envs.make("point_mass_oracle", residual=True)
+  common = dict(num_envs=16, unroll_length=8, num_minibatches=2, num_updates_per_batch=4,
+                episode_length=50, num_timesteps=16 * 8 * 20, learning_rate=3e-2, **TINY)
+  out = {}
+  for schedule in ("fixed", "adaptive"):
+    cfg = ppo_lib.make_config("bor", learning_rate_schedule=schedule, **common)
+    rows = trainer.train(env, cfg).metrics[5:]
+    out[schedule] = {k: float(np.mean([r[k] for r in rows]))
+                     for k in ("policy/kl", "policy/clip_fraction")}
+    if schedule == "adaptive":
+      lrs = [r["optimizer/learning_rate"] for r in rows]
+  print(out)
+  # Measured (seed 0): fixed KL 0.96, clip fraction 0.60; adaptive 0.025 and 0.17.
+  assert out["adaptive"]["policy/clip_fraction"] < 0.5 * out["fixed"]["policy/clip_fraction"]
+  assert out["adaptive"]["policy/kl"] < 0.25 * out["fixed"]["policy/kl"]
+  assert max(lrs) < 3e-2 and min(lrs) >= ppo_lib.LR_MIN
+
+
+def test_unknown_learning_rate_schedule_is_a_config_error():
+  with pytest.raises(config_lib.ConfigError, match="learning_rate_schedule must be one of"):
+    ppo_lib.make_config("bor", learning_rate_schedule="cosine")

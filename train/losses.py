@@ -232,11 +232,20 @@ def compute_loss(params: Dict[str, Any], normalizer: Dict[str, networks_lib.Runn
       "loss/total": loss, "loss/rl": l_rl, "loss/policy": l_clip, "loss/value": l_value,
       "loss/entropy": h, "loss/sup": l_sup,
       "policy/approx_kl": jnp.mean(data.behavior_log_prob - log_prob),
+      # Schulman's k3 estimate of KL(behaviour || current): >= 0 and of low variance.
+      "policy/kl": _k3_kl(jax.lax.stop_gradient(log_prob - data.behavior_log_prob)),
       "policy/clip_fraction": jnp.mean(jnp.abs(rho - 1.0) > cfg.clipping_epsilon),
       "policy/std": jnp.mean(jnp.exp(log_std)),
       "policy/sup_error": jnp.mean(jnp.abs(mean - data.sup_target)),
   }
   return loss, metrics
+
+
+def _k3_kl(log_ratio: jax.Array) -> jax.Array:
+  """Mean (r − 1) − log r, r = pi / pi_behaviour: Schulman's k3 estimate of KL(behaviour || pi)
+  (log r clipped to ±20, so that a far-moved policy gives a large finite value)."""
+  log_ratio = jnp.clip(log_ratio, -20.0, 20.0)
+  return jnp.mean(jnp.expm1(log_ratio) - log_ratio)
 
 
 def take_minibatches(rollout: Rollout, env_index: jax.Array,

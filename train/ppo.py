@@ -55,7 +55,12 @@ class PPOConfig:
     unroll_length: T, rollout / BPTT sequence length.
     num_minibatches: minibatches per epoch; must divide num_envs.
     num_updates_per_batch: epochs over each rollout.
-    learning_rate: Adam step size.
+    learning_rate: Adam step size (the initial one with the adaptive schedule).
+    learning_rate_schedule: "fixed", or "adaptive" (rsl_rl's): before every gradient step the
+      step size is divided by 1.5 when the minibatch's KL to the behaviour policy exceeds
+      2 x `desired_kl` and multiplied by 1.5 when it is under half of it, within [1e-5, 1e-2].
+    desired_kl: the KL that the adaptive schedule aims at (k3 estimate, mean over the
+      minibatch's steps).
     max_grad_norm: gradient-norm clip, applied to the actor's and the critic's gradients apart.
     entropy_cost: weight of the entropy bonus in L_rl.
     value_cost: weight of the value MSE in L_rl.
@@ -93,6 +98,8 @@ class PPOConfig:
   num_minibatches: int = 4
   num_updates_per_batch: int = 4
   learning_rate: float = 3e-4
+  learning_rate_schedule: str = "fixed"
+  desired_kl: float = 0.01
   max_grad_norm: float = 1.0
   entropy_cost: float = 1e-3
   value_cost: float = 0.5
@@ -122,7 +129,11 @@ class PPOConfig:
       value = getattr(self, name)
       if isinstance(value, bool) or not isinstance(value, int) or value < 0:
         raise ValueError(f"PPOConfig.{name} must be an integer >= 0, got {value!r}")
-    for name in ("learning_rate", "max_grad_norm", "reward_scaling", "clipping_epsilon"):
+    if self.learning_rate_schedule not in LR_SCHEDULES:
+      raise ValueError(f"PPOConfig.learning_rate_schedule must be one of {LR_SCHEDULES}, got "
+                       f"{self.learning_rate_schedule!r}")
+    for name in ("learning_rate", "max_grad_norm", "reward_scaling", "clipping_epsilon",
+                 "desired_kl"):
       if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
         raise ValueError(f"PPOConfig.{name} must be a finite number > 0, got "
                          f"{getattr(self, name)!r}")
@@ -146,6 +157,10 @@ class PPOConfig:
   def steps_per_update(self) -> int:
     return self.num_envs * self.unroll_length * self.action_repeat
 
+
+LR_SCHEDULES = ("fixed", "adaptive")
+# The adaptive schedule's bounds and factor (rsl_rl's).
+LR_MIN, LR_MAX, LR_FACTOR = 1e-5, 1e-2, 1.5
 
 METHODS: Dict[str, Dict[str, Any]] = {
     "bor": dict(residual=True, w_rl=1.0, w_sup=10.0),
@@ -289,6 +304,18 @@ def shuffle_minibatches(rollout: losses.Rollout, key: jax.Array,
   return losses.take_minibatches(rollout, perm, num_minibatches)
 
 
+def adapt_learning_rate(opt_state, kl: jax.Array, desired_kl: float):
+  """rsl_rl's adaptive step size on the `inject_hyperparams(adam)` state (the chain's second
+  element): ÷1.5 above 2 x `desired_kl`, x1.5 below half of it, within [LR_MIN, LR_MAX]."""
+  inner = opt_state[1]
+  lr = inner.hyperparams["learning_rate"]
+  lr = jnp.where(kl > 2.0 * desired_kl, lr / LR_FACTOR,
+                 jnp.where(kl < 0.5 * desired_kl, lr * LR_FACTOR, lr))
+  lr = jnp.clip(lr, LR_MIN, LR_MAX)
+  inner = inner._replace(hyperparams={**inner.hyperparams, "learning_rate": lr})
+  return (opt_state[0], inner) + tuple(opt_state[2:])
+
+
 def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PPO:
   """Builds the networks, the batched env and the jitted update for `env` (a single env).
 
@@ -320,10 +347,13 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
   # The actor and the critic are clipped separately: a large supervised (or value) gradient
   # must not shrink the other network's step through a shared global norm.
   clip = optax.clip_by_global_norm(cfg.max_grad_norm)
+  adaptive = cfg.learning_rate_schedule == "adaptive"
+  adam = (optax.inject_hyperparams(optax.adam)(learning_rate=cfg.learning_rate) if adaptive
+          else optax.adam(cfg.learning_rate))
   optimizer = optax.chain(
       optax.multi_transform({"policy": clip, "value": clip},
                             {"policy": "policy", "value": "value"}),
-      optax.adam(cfg.learning_rate))
+      adam)
   obs_keys = ("state", "privileged_state")
 
   def init(key: jax.Array) -> TrainingState:
@@ -383,6 +413,9 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
   def sgd_step(carry, minibatch: losses.Rollout):
     params, opt_state, normalizer = carry
     (_, metrics), grads = grad_fn(params, normalizer, minibatch, nets, cfg)
+    if adaptive:  # the step size for this step, from the KL the current params reach
+      opt_state = adapt_learning_rate(opt_state, metrics["policy/kl"], cfg.desired_kl)
+      metrics["optimizer/learning_rate"] = opt_state[1].hyperparams["learning_rate"]
     updates, opt_state = optimizer.update(grads, opt_state, params)
     params = optax.apply_updates(params, updates)
     params = {**params, "policy": networks_lib.project_params(params["policy"], cfg.network)}

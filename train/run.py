@@ -175,7 +175,8 @@ def resolve_config(args: argparse.Namespace) -> ppo_lib.PPOConfig:
 
 
 # What a checkpoint's state is built from: a resume keeps them.
-RESUME_FIXED = ("robot", "method", "residual", "network", "normalize_observations")
+RESUME_FIXED = ("robot", "method", "residual", "network", "normalize_observations",
+                "learning_rate_schedule")
 
 
 def default_config(robot: str, method: str, overrides: Dict[str, Any]) -> ppo_lib.PPOConfig:
