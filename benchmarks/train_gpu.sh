@@ -2,7 +2,7 @@
 # Large-batch BOR on Kangaroo on one GPU: evaluation success against training time, the time to
 # the first update with a warm compilation cache, and training against the env alone at the same
 # batch (docs/results.md, "Training throughput").
-#   OUT=/tmp/out [LR_SWEEP=0] bash benchmarks/train_gpu.sh
+#   OUT=/tmp/out [ADAPTIVE=0] bash benchmarks/train_gpu.sh
 set -u
 OUT=${OUT:-/tmp/train_gpu}
 mkdir -p "$OUT"
@@ -19,10 +19,18 @@ python3 -m train.run --robot kangaroo --out /tmp/train_gpu_warm --overwrite --nu
   2>&1 | grep -E "first update|^update" | head -2
 python3 benchmarks/train_throughput.py --robot kangaroo --num-envs 8192 --updates 3 \
   $(sets "${A#num_envs=8192,}") --out "$OUT/throughput.md" 2>&1 | quiet | tail -5
-if [ "${LR_SWEEP:-1}" = 1 ]; then  # the same batch at twice the step size
+if [ "${ADAPTIVE:-1}" = 1 ]; then  # the same batch with rsl_rl's adaptive step size
   python3 benchmarks/time_to_success.py --robot kangaroo --num-timesteps 6000000 --num-evals 7 \
-    --timeout 150 --out "$OUT/tts2" --config "A_lr1e3:$A,learning_rate=1e-3" 2>&1 | quiet | tail -3
+    --timeout 150 --out "$OUT/tts2" --config "A_adaptive:$A,learning_rate_schedule=adaptive" \
+    2>&1 | quiet | tail -3
 fi
 for f in "$OUT"/tts*/*.log; do echo "== $f"; grep -v "^update" "$f" | quiet | tail -4; grep "^update" "$f" | sed -n '1p;$p'; done
+# PPO's clip fraction, KL and step size per update of each run
+for m in "$OUT"/tts*/*/metrics.jsonl; do echo "== $m"; python3 -c "
+import json, sys
+rows = [json.loads(l) for l in open(sys.argv[1]) if l.strip()]
+for r in [r for r in rows if 'update' in r][::5]:
+  print(r['update'], r['env_steps'], round(r.get('policy/clip_fraction', -1), 3),
+        round(r.get('policy/kl', -1), 4), r.get('optimizer/learning_rate'))" "$m"; done
 rm -rf "$OUT"/tts*/*/checkpoints "$OUT"/tts*/*/exports "$OUT"/tts*/*/tb "$OUT"/tts*/*/export
 rm -f "$OUT"/tts*/*.log "$OUT"/tts*/rows.jsonl "$OUT"/tts*/*/config.json
