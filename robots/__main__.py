@@ -30,7 +30,8 @@ def _render(robot, path: str) -> str | None:
 
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(prog="python -m robots", description=__doc__)
-  parser.add_argument("name", help=f"one of: {', '.join(robots.names())}")
+  parser.add_argument("name", help=f"one of: {', '.join(robots.names())}, or an MJCF file "
+                      "(imported by robots.import_mjcf)")
   parser.add_argument("--json", action="store_true", help="print the summary as JSON")
   parser.add_argument("--image", metavar="PNG", help="render the robot standing to this file")
   args = parser.parse_args(argv)

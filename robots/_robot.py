@@ -13,6 +13,7 @@ import mujoco
 import numpy as np
 
 SIDES = ("left", "right")
+TIMESTEP = 0.001  # s: the physics step the controller and the env run at (5 per control tick)
 
 
 class RobotError(ValueError):
@@ -255,6 +256,15 @@ def build_robot(name: str, model: mujoco.MjModel, metadata: RobotMetadata) -> Ro
       _id(model, G, g, "geom")
     if len(md.contact_geoms[s]) != len(md.contact_sites[s]):
       raise RobotError(f"{s}: contact_geoms and contact_sites differ in length")
+    if len(set(md.contact_geoms[s])) != len(md.contact_geoms[s]):
+      dup = next(g for g in md.contact_geoms[s] if list(md.contact_geoms[s]).count(g) > 1)
+      raise RobotError(f"{s} foot: contact geom '{dup}' is named for two contact points")
+    if len(set(md.contact_sites[s])) != len(md.contact_sites[s]):
+      dup = next(c for c in md.contact_sites[s] if list(md.contact_sites[s]).count(c) > 1)
+      raise RobotError(f"{s} foot: contact site '{dup}' is named for two contact points")
+  if not np.isclose(model.opt.timestep, TIMESTEP, rtol=1e-9, atol=0):
+    raise RobotError(f"timestep {model.opt.timestep:g} s: the controller runs physics at "
+                     f"{TIMESTEP:g} s (robots.import_mjcf converts it)")
   n_expected = 4 if md.foot_type == "flat" else 2
   if contact_ids.shape[1] != n_expected:
     raise RobotError(f"a {md.foot_type} foot needs {n_expected} contact points, "
@@ -282,6 +292,13 @@ def build_robot(name: str, model: mujoco.MjModel, metadata: RobotMetadata) -> Ro
   mujoco.mj_resetDataKeyframe(model, data, key)
   mujoco.mj_forward(model, data)
   home_qpos = data.qpos.copy()
+  for s, row in zip(SIDES, contact_ids):
+    p = data.site_xpos[row]
+    for i in range(len(row)):
+      for k in range(i + 1, len(row)):
+        if np.linalg.norm(p[i] - p[k]) < 1e-3:
+          raise RobotError(f"{s} foot: contact sites '{md.contact_sites[s][i]}' and "
+                           f"'{md.contact_sites[s][k]}' coincide (within 1 mm)")
   sole_z = float(np.min(data.site_xpos[contact_ids.ravel(), 2]))
   com_height = float(data.subtree_com[0, 2] - sole_z)
   # Foot polygon in the foot frame, from the left foot.

@@ -195,8 +195,9 @@ def test_unitree_h1_loads_when_installed():
   r = robots.load("unitree_h1")
   m = r.mj_model
   assert r.dof_per_leg == 5 and m.nu == 19 and m.opt.timestep == pytest.approx(0.001)
-  assert np.all(m.actuator_biastype == mujoco.mjtBias.mjBIAS_NONE)  # servos became motors
+  assert r.foot_type == "line"  # no ankle roll joint: toe and heel
+  assert np.all(m.actuator_biastype == mujoco.mjtBias.mjBIAS_NONE)
   d = mujoco.MjData(m)
   mujoco.mj_resetDataKeyframe(m, d, 0)
   mujoco.mj_forward(m, d)
-  assert d.ncon == 8
+  assert d.ncon == 4
