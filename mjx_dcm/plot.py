@@ -127,7 +127,8 @@ def draw(robot, cfg, times, refs, command, out: str):
 
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-  p.add_argument("--robot", default="h1_2", help="robot name (robots.names())")
+  p.add_argument("--robot", default="h1_2",
+                 help="robot name (robots.names()) or an MJCF biped's path (.xml)")
   p.add_argument("--command", default="0.2,0,0.2", help="vx,vy,wz (m/s, m/s, rad/s)")
   p.add_argument("--seconds", type=float, default=6.0)
   p.add_argument("--dt", type=float, default=0.005, help="planner period (s)")

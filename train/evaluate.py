@@ -17,16 +17,20 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 from typing import Optional
 
+from flax import serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from train import envs
 from train import evaluator as evaluator_lib
 from train import export as export_lib
+from train import networks as networks_lib
 from train.envs import biped
 from train.envs import mbc as mbc_lib
 
@@ -47,6 +51,35 @@ def scripted_policy(name: str, env) -> evaluator_lib.Policy:
 def exported_policy(exported: export_lib.ExportedPolicy) -> evaluator_lib.Policy:
   return evaluator_lib.Policy(exported.init_carry,
                               lambda params, c, s: exported.policy_fn(c, s.obs["state"]))
+
+
+def exported_actor(directory: str):
+  """An export's actor with its parameters kept out of the program.
+
+  `exported_policy` bakes an export's parameters into the compiled evaluation; here they are the
+  evaluator's `params` argument instead, so that one compiled evaluation (`make_evaluator` with
+  `evaluator.actor_policy(networks)`) serves every export of the same network on the same env.
+
+  Args:
+    directory: an export folder (`export.find_export`).
+
+  Returns:
+    (networks, params, config): `networks.make_networks` of the export's network (its critic is
+    unused), `(actor params, {"state": normalizer})` as `evaluator.actor_policy` takes them, and
+    the export's config.json.
+  """
+  with open(os.path.join(directory, "config.json")) as f:
+    config = json.load(f)
+  with open(os.path.join(directory, "params.msgpack"), "rb") as f:
+    blob = serialization.msgpack_restore(f.read())
+  net_cfg = networks_lib.network_config_from_dict(config["network"])
+  n = int(config["observation_size"])
+  networks = networks_lib.make_networks(net_cfg, {"state": (n,), "privileged_state": (n,)},
+                                        int(config["action_size"]), config["action_scale"])
+  std = jnp.asarray(blob["obs_std"])
+  stats = networks_lib.RunningStatistics(count=jnp.ones(()), mean=jnp.asarray(blob["obs_mean"]),
+                                         summed_variance=jnp.zeros_like(std), std=std)
+  return networks, (jax.tree.map(jnp.asarray, blob["policy"]), {"state": stats}), config
 
 
 def make_env(robot: str, policy: str, config: biped.EnvConfig, residual: Optional[bool] = None):
@@ -107,7 +140,8 @@ def _video(path, env, qpos, alive_steps, fps=30):
 
 def main(argv=None) -> int:
   ap = argparse.ArgumentParser(prog="python -m train.evaluate", description=__doc__.split("\n")[0])
-  ap.add_argument("--robot", default=None, help="default: the checkpoint's robot, else kangaroo")
+  ap.add_argument("--robot", default=None, help="a robot's name or an MJCF biped's path (.xml); "
+                  "default: the checkpoint's robot, else kangaroo")
   ap.add_argument("--policy", default="base", choices=POLICIES)
   ap.add_argument("--checkpoint", help="a train.run output DIR (its export/) to evaluate instead")
   ap.add_argument("--beta", type=float, default=1.0)
@@ -146,7 +180,7 @@ def main(argv=None) -> int:
     except ValueError as e:
       raise SystemExit(f"error: {e}") from None
   policy = args.policy
-  robot = args.robot
+  robot = envs.robot_name(args.robot) if args.robot else None  # an MJCF path, absolute
   trained_steps = None
   if args.checkpoint:
     try:

@@ -36,8 +36,8 @@ BIPED_BACKEND = {
 
 def ppo_defaults(robot: str, backend: str | None = None) -> Dict[str, Any]:
   """`PPOConfig` overrides (dotted keys) for env `robot` on JAX backend `backend` ({} for an env
-  without recommended settings)."""
-  if robot in envs.BIPEDS:
+  without recommended settings). Every biped (a `robots` name or an MJCF path) shares one set."""
+  if envs.is_biped(robot):
     out = dict(BIPED)
     out.update(BIPED_BACKEND.get(backend, BIPED_BACKEND["gpu"] if backend else {}))
     return out

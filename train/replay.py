@@ -41,6 +41,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from train import envs
 from train import export as export_lib
 from train.envs import biped
 from train.envs import randomize
@@ -176,7 +177,7 @@ class Replay:
   from_mujoco`) are C MuJoCo's.
 
   Args:
-    robot: a `train.envs.BIPEDS` entry.
+    robot: a robot of `robots.names()` or an MJCF biped's path.
     policy: a `Policy` (see `load_policy`).
     config: the env's `EnvConfig` (e.g. `policy_env_config(policy, beta, seconds)`).
     physics: `(model, data, n_before) -> (q_obs, v_obs, finite)`, stepping `data` in place.
@@ -440,7 +441,8 @@ def main(argv=None) -> int:
   ap = argparse.ArgumentParser(prog="python -m train.replay", description=__doc__.split("\n")[0])
   ap.add_argument("--policy", required=True,
                   help="base, oracle, or an exported policy (a train.run DIR or its export/)")
-  ap.add_argument("--robot", default=None, help="default: the export's robot, else kangaroo")
+  ap.add_argument("--robot", default=None, help="a robot's name or an MJCF biped's path (.xml); "
+                  "default: the export's robot, else kangaroo")
   ap.add_argument("--seconds", type=float, default=5.0)
   ap.add_argument("--beta", type=float, default=1.0)
   ap.add_argument("--episodes", type=int, default=1)
@@ -460,7 +462,7 @@ def main(argv=None) -> int:
         render.check_video_writer()
       except RuntimeError as e:
         raise ReplayError(f"--video: {e}") from None
-    robot = args.robot
+    robot = envs.robot_name(args.robot) if args.robot else None  # an MJCF path, absolute
     if robot is None:
       robot = (load_policy(args.policy).config.get("robot")
                if args.policy not in SCRIPTED else None) or "kangaroo"

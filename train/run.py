@@ -99,8 +99,8 @@ def enable_compile_cache(path: Optional[str]) -> None:
 
 def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
   p = argparse.ArgumentParser(prog="python -m train.run", description=__doc__.split("\n")[0])
-  p.add_argument("--robot", required=True, help="env name for train.envs.make: "
-                 + ", ".join(envs.names()))
+  p.add_argument("--robot", required=True, help="env name for train.envs.make ("
+                 + ", ".join(envs.names()) + ") or an MJCF biped's path (.xml)")
   p.add_argument("--method", choices=sorted(ppo_lib.METHODS), default=None,
                  help="preset (default bor)")
   p.add_argument("--num-envs", type=int, default=None)
@@ -124,6 +124,7 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
                  help="multi-host: call jax.distributed.initialize() first (JAX_COORDINATOR_ADDRESS, "
                       "JAX_NUM_PROCESSES, JAX_PROCESS_ID, or SLURM/MPI auto-detection)")
   args = p.parse_args(argv)
+  args.robot = envs.robot_name(args.robot)  # an MJCF path is recorded absolute
   if args.devices.strip().lower() != "all" and not args.devices.strip().isdigit():
     p.error(f"--devices expects 'all' or a positive integer, got {args.devices!r}")
   return args
@@ -262,6 +263,15 @@ def _prune_exports(out: str, keep) -> None:
       shutil.rmtree(os.path.join(root, name), ignore_errors=True)
 
 
+def _robot_source(robot: str) -> Dict[str, Any]:
+  """Where an MJCF robot came from (its file's SHA-256), for the export; {} for a named robot."""
+  if not robot.endswith(".xml") or not os.path.isfile(robot):
+    return {}
+  import hashlib  # pylint: disable=g-import-not-at-top
+  with open(robot, "rb") as f:
+    return {"robot_sha256": hashlib.sha256(f.read()).hexdigest()}
+
+
 def main(argv: Optional[List[str]] = None) -> int:
   t_start = time.perf_counter()
   args = parse_args(argv)
@@ -345,7 +355,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     export_lib.export_policy(
         directory, ppo.networks, ts.params["policy"], ts.normalizer["state"],
         cfg.normalize_observations,
-        extra_config={"robot": cfg.robot, "method": cfg.method, "residual": cfg.residual,
+        extra_config={"robot": cfg.robot, **_robot_source(cfg.robot), "method": cfg.method,
+                      "residual": cfg.residual,
                       "env_steps": int(ts.env_steps),
                       "env": export_lib.policy_settings(getattr(env, "unwrapped", env))})
 

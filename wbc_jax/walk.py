@@ -66,7 +66,8 @@ def walk(robot_name: str, command: str, seconds: float, backend: str = "mujoco",
 
 def main(argv: Sequence[str] | None = None) -> int:
   ap = argparse.ArgumentParser(prog="python -m wbc_jax.walk", description=__doc__.split("\n")[0])
-  ap.add_argument("--robot", required=True, help=", ".join(robots.names()))
+  ap.add_argument("--robot", required=True,
+                  help=", ".join(robots.names()) + ", or an MJCF biped's path (.xml)")
   ap.add_argument("--command", default="0.2,0,0", help="VX,VY,WZ[;T2:VX,VY,WZ...]")
   ap.add_argument("--seconds", type=float, default=10.0)
   ap.add_argument("--backend", choices=BACKENDS, default="mujoco")

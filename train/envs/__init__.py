@@ -22,9 +22,11 @@ overrides it) and `residual: bool`: True means the action is tau_r and the env a
 tau_b + tau_r; False means the action is the full torque. The training wrappers add
 `info["truncation"]`, the time limit and auto-reset; envs need not.
 
-Registered: the paper's bipeds ("kangaroo", "h1_2", "bruce": `train.envs.biped.BipedEnv`), the
-point-mass check ("point_mass_oracle"), and "brax:<name>" (`brax.envs.get_environment(<name>)`
-through `BraxEnv`, which takes no config).
+Registered: every robot of `robots.names()` (the paper's "kangaroo", "h1_2", "bruce" and the
+imported Menagerie bipeds: `train.envs.biped.BipedEnv`), any MJCF biped by its file's path (a
+name ending in ".xml", imported by `robots.import_mjcf`), the point-mass check
+("point_mass_oracle"), and "brax:<name>" (`brax.envs.get_environment(<name>)` through `BraxEnv`,
+which takes no config).
 """
 
 from __future__ import annotations
@@ -40,7 +42,19 @@ class _Entry(NamedTuple):
 
 
 _REGISTRY: Dict[str, _Entry] = {}
-BIPEDS = ("kangaroo", "h1_2", "bruce")
+BIPEDS = ("kangaroo", "h1_2", "bruce")  # the paper's robots
+
+
+def is_biped(name: str) -> bool:
+  """A robot that `robots.load` knows by name, or an MJCF file's path (ending in ".xml")."""
+  import robots  # pylint: disable=g-import-not-at-top
+  return name in robots.names() or str(name).endswith(".xml")
+
+
+def robot_name(name: str) -> str:
+  """`name` as a config and an export record it: an MJCF path made absolute, a name as is."""
+  import os  # pylint: disable=g-import-not-at-top
+  return os.path.abspath(os.path.expanduser(name)) if str(name).endswith(".xml") else name
 
 
 def register(name: str, factory: Callable[..., Any], default_config: Callable[[], Any]) -> None:
@@ -61,12 +75,26 @@ def _biped(name: str) -> _Entry:
 
 
 def _check(name: str) -> None:
-  if name not in _REGISTRY and not name.startswith("brax:"):
-    raise KeyError(f"unknown env {name!r}; known envs: {sorted(_REGISTRY)} (and 'brax:<name>')")
+  if name in _REGISTRY or name.startswith("brax:"):
+    return
+  if str(name).endswith(".xml"):
+    import os  # pylint: disable=g-import-not-at-top
+    if not os.path.isfile(name):
+      raise KeyError(f"no MJCF file {name!r}")
+    return
+  if not is_biped(name):
+    raise KeyError(f"unknown env {name!r}; known envs: {list(names())} (an MJCF file's path, "
+                   "ending in .xml, and 'brax:<name>')")
+
+
+def _entry(name: str) -> _Entry:
+  return _REGISTRY[name] if name in _REGISTRY else _biped(name)
 
 
 def names() -> Tuple[str, ...]:
-  return tuple(sorted(_REGISTRY))
+  """The registered envs and every robot of `robots.names()`."""
+  import robots  # pylint: disable=g-import-not-at-top
+  return tuple(sorted(set(_REGISTRY) | set(robots.names())))
 
 
 def default_config(name: str) -> Optional[Any]:
@@ -76,7 +104,7 @@ def default_config(name: str) -> Optional[Any]:
     KeyError: unknown env name.
   """
   _check(name)
-  return None if name.startswith("brax:") else _REGISTRY[name].config()
+  return None if name.startswith("brax:") else _entry(name).config()
 
 
 def make(name: str, config: Optional[Any] = None, residual: bool = True):
@@ -91,7 +119,7 @@ def make(name: str, config: Optional[Any] = None, residual: bool = True):
     if config is not None:
       raise ValueError(f"{name} takes no env config")
     return BraxEnv.from_name(name[len("brax:"):])
-  entry = _REGISTRY[name]
+  entry = _entry(name)
   return entry.factory(entry.config() if config is None else config, residual)
 
 

@@ -138,7 +138,7 @@ class BipedEnv:
   """Algorithm 1 on MJX, with base and oracle torques on device.
 
   Args:
-    robot: a `robots.names()` entry.
+    robot: a `robots.names()` entry or an MJCF biped's path (`robots.load`).
     config: `EnvConfig`.
     residual: the action is τ_r added to τ_b (BOR, ResRL, IL), else the full torque (OR).
   """
