@@ -112,11 +112,17 @@ def restore(directory: str, target: Any, step: Optional[int] = None) -> Tuple[An
 
 
 def steps(directory: str) -> List[int]:
-  """The checkpoint steps under `directory/checkpoints`, oldest first."""
-  if not os.path.isdir(os.path.join(directory, "checkpoints")):
+  """The checkpoint steps under `directory/checkpoints`, oldest first.
+
+  Read from the folder names (orbax renames a step's folder to its number once the step is
+  written), not through a `CheckpointManager`, whose creation synchronizes all processes: any
+  one process may call this.
+  """
+  root = os.path.join(directory, "checkpoints")
+  if not os.path.isdir(root):
     return []
-  with _manager(directory, None) as mngr:
-    return sorted(mngr.all_steps())
+  return sorted(int(n) for n in os.listdir(root)
+                if n.isdigit() and os.path.isdir(os.path.join(root, n)))
 
 
 class CheckpointError(RuntimeError):
