@@ -32,7 +32,8 @@ def _rel(x, ref):
 
 
 _dense = jax.jit(dense_ip.solve_batched,
-                 static_argnames=("iterations", "backend", "interpret", "sizes", "tiling"))
+                 static_argnames=("iterations", "backend", "interpret", "sizes", "tiling",
+                                  "stabilize"))
 
 
 def test_sweep_inverse_matches_numpy():
@@ -86,13 +87,18 @@ def test_float32_matches_float64_qpax_on_random_qps(n, m, p, random_qps):
 
 @pytest.mark.slow
 def test_float64_dense_is_qpax_iteration(random_qps):
-  """Same algorithm: in float64 the dense solver follows qpax's iterates, step for step."""
+  """Same algorithm: in float64 the unstabilized dense solver follows qpax's iterates, step for
+  step; stabilized, it reaches the same solution and multipliers."""
   batch = random_qps(28, 6, 44, 4, seed=3)
   with jax.enable_x64(True):
     args = [jnp.asarray(a, jnp.float64) for a in batch]
     x_q = jax.vmap(lambda *a: qpax.solve_qp(*a, solver_tol=0.0, max_iter=6)[0])(*args)
-    x_d = _dense(*args, iterations=6).x
+    x_d = _dense(*args, iterations=6, stabilize=False).x
     np.testing.assert_allclose(np.asarray(x_d), np.asarray(x_q), rtol=1e-8, atol=1e-9)
+    plain = _dense(*args, iterations=30, stabilize=False)
+    stable = _dense(*args, iterations=30)
+    for a, b in zip(stable, plain):  # x, s, z, y: the multipliers are mapped back to the QP's
+      np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
 
 
 @pytest.mark.slow

@@ -189,10 +189,10 @@ def test_cpu_batches_stay_off_lapack(random_qps):
   auto = lambda q: qplib.solve(q, 5).x  # the env's default
   assert "lapack" not in hlo(auto, 4) and "lapack" not in hlo(auto, 12)
   assert "lapack" in hlo(lambda q: qplib.solve(q, 5, "qpax").x, 4)  # what the check catches
-  # The dense solver gives qpax's numbers.
-  np.testing.assert_allclose(np.asarray(jax.jit(jax.vmap(auto))(qp)),
-                             np.asarray(jax.jit(jax.vmap(lambda q: qplib.solve(q, 5, "qpax").x))(qp)),
-                             rtol=2e-3, atol=2e-3)
+  # The dense solver reaches qpax's solution (its stabilized iterates differ on the way).
+  converged = lambda solver: np.asarray(jax.jit(jax.vmap(
+      lambda q: qplib.solve(q, 30, solver).x))(qp))
+  np.testing.assert_allclose(converged("auto"), converged("qpax"), rtol=2e-3, atol=2e-3)
 
 
 _QP_FIELDS = ("Q", "q", "A", "b", "G", "h")

@@ -91,6 +91,9 @@ def test_infeasible_qp_falls_back_without_nan(h1, cast):
   assert bool(diag.fallback)
   assert np.all(np.isfinite(np.asarray(tau)))
   assert np.all(np.abs(np.asarray(tau)) <= 1e-3 + 1e-9)
+  # Rejected for what it violates: the iterate stays finite on an infeasible QP.
+  reasons = dict(zip(controller.REJECTION_REASONS, np.asarray(diag.rejected)))
+  assert reasons["inequality"] and not reasons["nonfinite"], reasons
 
 
 def test_nan_state_falls_back_without_nan(h1, cast):
@@ -100,6 +103,7 @@ def test_nan_state_falls_back_without_nan(h1, cast):
                                                             cast(ref, jnp.float32), cfg)
   assert bool(diag.fallback)
   assert np.all(np.isfinite(np.asarray(tau)))
+  assert np.asarray(diag.rejected).tolist() == [True, False, False, False]  # "nonfinite" only
 
 
 def test_swing_foot_carries_no_force(h1, cast):

@@ -21,8 +21,9 @@ support rectangle, in the sole frame, inside the contact wrench cone of the same
 (`qp.contact_wrench_cone`): the same set of feasible contact wrenches, with 12 force variables
 instead of 24 (30 in all), which a QP solver pays for cubically.
 
-A solve whose result is non-finite or violates its constraints is replaced by a joint PD with
-gravity compensation; the event is flagged in the diagnostics and never emits NaN.
+A solve whose result is non-finite, violates its constraints or is far from complementary is
+replaced by a joint PD with gravity compensation; the event and its reasons (`REJECTION_REASONS`,
+`rejection`) are flagged in the diagnostics, and no NaN is emitted.
 """
 
 from __future__ import annotations
@@ -40,6 +41,8 @@ from wbc_jax import qp as qplib
 
 GRAVITY = 9.81
 CONTACT_MODELS = ("points", "wrench")
+# Why a QP result is rejected, in the order of `Diagnostics.rejected` (`rejection`).
+REJECTION_REASONS = ("nonfinite", "equality", "inequality", "complementarity")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +86,7 @@ class WBCConfig:
   qp_solver: str = "auto"  # "auto", "qpax", "dense" or "pallas" (see `wbc_jax.qp.solve`)
   eq_tol: float = 1e-3  # accepted equality residual (share of the weight)
   ineq_tol: float = 1e-2  # accepted constraint violation (share of weight / of torque limit)
+  gap_tol: float = 1e-2  # accepted complementarity mean(s ∘ z) / max diag Q (`qp.Solution.gap`)
   fallback_omega: float = 15.0
 
   @classmethod
@@ -175,6 +179,8 @@ class Diagnostics(NamedTuple):
   ineq_violation: jax.Array  # () relative
   fallback: jax.Array  # () bool: the QP result was rejected
   saturation: jax.Array  # () share of joints at their torque limit
+  gap: jax.Array  # () complementarity of the solve (`qp.Solution.gap`)
+  rejected: jax.Array  # (4,) bool: why it was rejected, per `REJECTION_REASONS`
 
 
 def rotz(yaw):
@@ -374,6 +380,21 @@ def torques_from_solution(dyn, cfg: WBCConfig, x, JT=None):
   return (dyn.M[act] @ x[:nv] + h[act] - JT[act] @ f)
 
 
+def rejection(sol: qplib.Solution, tau_qp: jax.Array, cfg: WBCConfig) -> jax.Array:
+  """Why a QP result is not used: (4,) bool per `REJECTION_REASONS`, none set if it is.
+
+  "nonfinite": x or the torques τ (nu,) from it are not finite; otherwise each tolerance of `cfg`
+  that the solve misses: "equality" (`eq_tol` on ‖A x − b‖∞, the floating base's unbalanced
+  wrench as a share of the weight), "inequality" (`ineq_tol` on max(G x − h, 0), shares of the
+  weight and of the torque limits) and "complementarity" (`gap_tol` on `qp.Solution.gap`: the
+  interior point stopped short of optimality). A non-finite result sets only "nonfinite".
+  """
+  finite = sol.finite & jnp.all(jnp.isfinite(tau_qp))
+  return jnp.stack([~finite, finite & ~(sol.eq_residual < cfg.eq_tol),
+                    finite & ~(sol.ineq_violation < cfg.ineq_tol),
+                    finite & ~(sol.gap < cfg.gap_tol)])
+
+
 def control(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
   # Full float32 matmuls: on GPUs the default precision (TF32) ruins the interior point's accuracy.
   with jax.default_matmul_precision("highest"):
@@ -401,8 +422,8 @@ def _control(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
   qacc, f_tilde = sol.x[:nv], sol.x[nv:]
   tau_qp = torques_from_solution(dyn, cfg, sol.x, aux["contact_map"]["JT"])
 
-  ok = (sol.finite & jnp.all(jnp.isfinite(tau_qp)) & (sol.eq_residual < cfg.eq_tol)
-        & (sol.ineq_violation < cfg.ineq_tol))
+  rejected = rejection(sol, tau_qp, cfg)
+  ok = ~jnp.any(rejected)
   # Fallback: joint PD with gravity compensation, gains scaled by each joint's inertia.
   w = cfg.fallback_omega
   m_jj = dyn.M[act, act]
@@ -428,5 +449,7 @@ def _control(dyn, ref: TaskReferences, cfg: WBCConfig, mu=None):
       ineq_violation=jnp.where(sol.finite, sol.ineq_violation, jnp.inf),
       fallback=~ok,
       saturation=jnp.mean(jnp.abs(tau) >= 0.999 * tau_max),
+      gap=jnp.where(sol.finite, sol.gap, jnp.inf),
+      rejected=rejected,
   )
   return tau, diag

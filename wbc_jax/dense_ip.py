@@ -26,6 +26,33 @@ The step is 0.99 × the largest α ≤ 1 that keeps s, z > 0; s and z are floore
 step, so that the float32 weights z/s stay bounded: at √ε in float64 (as qpax does), and at 3e-5
 in float32, where √ε (3.5e-4) would cap the solution's accuracy (`slack_floor`).
 
+Stabilization (`stabilize=True`, the default) makes the iteration hold up in float32 on QPs whose
+tasks ask for more than the contacts or the torque limits allow, where the multipliers are large
+while some directions of Q (a contact force's, regularized by `w_force` alone) are nearly flat:
+
+* Equilibration. The iteration runs on the QP with cost c (½xᵀQx + qᵀx), c = 1 / max diag Q: the
+  same x, multipliers scaled by c (mapped back at the end), and z floored at c × the floor, so that
+  the floor keeps its meaning in the given QP's units. With Q's diagonal at 1 the initial point
+  (below), which weighs the constraints against Q, starts at the multipliers' scale, and the fixed
+  budget converges on those QPs (in float64 too).
+* Augmented Newton matrix. Every Newton system is solved as the equivalent
+
+      [H + ρ AᵀA  Aᵀ] [dx]   [p1 + ρ Aᵀv4]
+      [A          0 ] [dy] = [v4         ],     ρ = `AUGMENTATION` / max diag AᵀA (units of c Q),
+
+  which has the same solution (A dx = v4). Without it, large weights z/s at the slack floor make
+  rounding H to float32 erase its flat directions, and the Newton steps, and so the solution, go
+  wrong, with equality residuals that more iterations do not remove; ρ AᵀA stiffens every
+  direction that moves the floating base's wrench. It enters the Newton matrix only: added to the
+  cost it would round the QP itself, and cost the flat directions (internal contact forces) their
+  accuracy.
+* Hold. Near convergence (μ < `MU_HOLD`) a step that raises μ more than `MU_GROWTH`-fold comes from
+  a float32 Newton direction gone wrong; it is not taken, and the iterate stays.
+* Cap. z is capped at `MULTIPLIER_CAP`: on an infeasible QP it grows until float32 overflows, and
+  the result is NaN; capped, the iterate stays finite and shows what the QP violates.
+
+`stabilize=False` runs qpax's iteration on the QP as given.
+
 Why this form: qpax on a GPU spends each iteration in dozens of small batched cuSolver/cuBLAS
 Cholesky and triangular-solve launches. Here every operation is one a Pallas Triton kernel can
 express, so a whole solve — all iterations — is ONE kernel launch with one QP per program, the data
@@ -217,6 +244,19 @@ def _qmv(Q, x):
 FLOAT32_FLOOR = 3e-5
 
 
+# ρ max diag AᵀA of the augmented Newton matrix, in units of max diag Q (module docstring). Chosen
+# on whole-body QPs of randomized rollouts at β = 1 against float64: a tenth of it leaves more of
+# the hard QPs inaccurate, and so does ten times it.
+AUGMENTATION = 30.0
+# Near convergence (μ below MU_HOLD, in the equilibrated QP's units) a step that raises μ more than
+# MU_GROWTH-fold is not taken (module docstring, "Hold").
+MU_HOLD = 1e-2
+MU_GROWTH = 3.0
+# The cap of z (module docstring, "Cap"), in the equilibrated QP's units, in which the multipliers
+# of feasible whole-body QPs stay orders of magnitude below it.
+MULTIPLIER_CAP = 1e8
+
+
 def slack_floor(dtype) -> float:
   """The floor of s and z at each step: `FLOAT32_FLOOR` in float32, √ε in other precisions."""
   if jnp.dtype(dtype) == jnp.float32:
@@ -225,7 +265,8 @@ def slack_floor(dtype) -> float:
 
 
 def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
-                dot: Callable[[jax.Array, jax.Array], jax.Array] = xla_dot) -> Result:
+                dot: Callable[[jax.Array, jax.Array], jax.Array] = xla_dot,
+                stabilize: bool = True) -> Result:
   """One padded QP in tiles, `iterations` Mehrotra predictor-corrector steps (module docstring).
 
   Written only with operations that Pallas' Triton backend lowers (elementwise ops, `where`,
@@ -244,27 +285,37 @@ def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
       equalities (all Python ints; padding at the end of each tile).
     iterations: fixed number of interior point steps (Python int; no early exit).
     dot: matrix product for the matrix-matrix products.
+    stabilize: equilibrate, augment the Newton matrix, hold diverging steps and cap z (module
+      docstring); False runs qpax's iteration on the QP as given.
 
   Returns:
-    `Result` with tuples of padded tiles x[c], s[r], z[r], and y (M,). Non-finite inputs give
-    non-finite x.
+    `Result` with tuples of padded tiles x[c], s[r], z[r], and y (M,), the multipliers of the QP
+    as given. Non-finite inputs give non-finite x.
   """
   nc, nr = len(q), len(h)
   M = b.shape[0]
   dtype = b.dtype
   p = sum(p_real)
-  floor = slack_floor(dtype)
   real = tuple(_iota((hr.shape[0],), 0) < pr for hr, pr in zip(h, p_real))  # not padding
   eq_pad = (_iota((M, M), 0) == _iota((M, M), 1)) & (_iota((M, M), 0) >= m)
   At = tuple(a.T for a in A)
+  if stabilize:
+    Q, q, scale, AtA = _equilibrate(Q, q, A, At, n_real, dot)
+  else:
+    scale, AtA = jnp.ones((), dtype), None
+  floor = slack_floor(dtype)
+  z_floor = floor * scale  # the floor of z in the given problem's units
+  z_max = MULTIPLIER_CAP if stabilize else jnp.inf
 
   def hessian(w):
-    """Upper tiles of Q + Gᵀ diag(w) G (w = None: Q + GᵀG)."""
+    """Upper tiles of Q + Gᵀ diag(w) G (+ ρ AᵀA, stabilized; w = None: Q + GᵀG)."""
     H = [[None] * nc for _ in range(nc)]
     for c in range(nc):
       for d in range(c, nc):
         terms = [dot(G[r][c].T if w is None else G[r][c].T * w[r][None, :], G[r][d])
                  for r in range(nr)]
+        if w is not None and AtA is not None:
+          terms.append(AtA[c][d])
         H[c][d] = Q[c][d] + _sum(terms)
     return H
 
@@ -313,7 +364,7 @@ def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
   def step(_, state):
     x, s, z, y = state
     s = _tmap(lambda rr, a: jnp.where(rr, jnp.maximum(a, floor), 1.0), real, s)
-    z = _tmap(lambda rr, a: jnp.where(rr, jnp.maximum(a, floor), 0.0), real, z)
+    z = _tmap(lambda rr, a: jnp.where(rr, jnp.clip(a, z_floor, z_max), 0.0), real, z)
     r1 = _tmap(lambda a, qc, c, d: a + qc + c + d, _qmv(Q, x), q, a_mtv(y), _bmtv(G, z))
     r2 = _tmap(jnp.multiply, s, z)
     r3 = _tmap(lambda a, sr, hr: a + sr - hr, _bmv(G, x), s, h)
@@ -323,6 +374,8 @@ def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
     def newton(v1, v2, v3, v4):
       t = _tmap(lambda zr, a, c, sr: (zr * a - c) / sr, z, v3, v2, s)
       p1 = _tmap(jnp.add, v1, _bmtv(G, t))
+      if AtA is not None:  # the ρ AᵀA dx added to H, on A dx = v4
+        p1 = _tmap(jnp.add, p1, a_mtv(v4))
       dy = _mv(Finv, ah_mv(AHinv, p1) - v4)
       dx = _qmv(Hinv, _tmap(jnp.subtract, p1, a_mtv(dy)))
       ds = _tmap(jnp.subtract, v3, _bmv(G, dx))
@@ -342,10 +395,45 @@ def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
     dx, ds, dz, dy = newton(neg(r1), v2, neg(r3), -r4)
     alpha = 0.99 * jnp.minimum(step_length(s, ds), step_length(z, dz))
     upd = lambda v, dv: _tmap(lambda a, c: a + alpha * c, v, dv)
-    return upd(x, dx), upd(s, ds), upd(z, dz), y + alpha * dy
+    new = upd(x, dx), upd(s, ds), upd(z, dz), y + alpha * dy
+    if stabilize:
+      # μ of the new iterate as the next step sees it (floored), against this step's.
+      mu_new = _sum(jnp.sum(jnp.where(rr, jnp.maximum(a, floor) * jnp.clip(c, z_floor, z_max),
+                                      0.0)) for rr, a, c in zip(real, new[1], new[2])) / p
+      hold = (mu < MU_HOLD) & (mu_new > MU_GROWTH * mu)
+      new = jax.tree.map(lambda old, a: jnp.where(hold, old, a), (x, s, z, y), new)
+    return new
 
   x, s, z, y = lax.fori_loop(0, iterations, step, (x, s, z, y))
-  return Result(x, s, z, y)
+  # Multipliers of the given QP.
+  return Result(x, s, _tmap(lambda a: a / scale, z), y / scale)
+
+
+def _equilibrate(Q, q, A, At, n_real, dot):
+  """The equilibrated QP's tiles (module docstring): (c Q, c q, c, ρ c AᵀA).
+
+  Q: upper tiles (padding: 1 on the diagonal, kept); q: tiles; A, At: column tiles of A and Aᵀ;
+  n_real: real variables per tile. ρ c AᵀA (upper tiles) is what the Newton matrix adds.
+  """
+  nc = len(q)
+  eye = [_iota(Q[c][c].shape, 0) == _iota(Q[c][c].shape, 1) for c in range(nc)]
+  real = [_iota((q[c].shape[0],), 0) < n_real[c] for c in range(nc)]
+
+  def max_diag(T):  # largest real diagonal entry of upper tiles T
+    return functools.reduce(jnp.maximum, [
+        jnp.max(jnp.where(real[c], jnp.sum(jnp.where(eye[c], T[c][c], 0.0), axis=1), 0.0))
+        for c in range(nc)])
+
+  tiny = jnp.finfo(q[0].dtype).tiny
+  scale = 1.0 / jnp.maximum(max_diag(Q), tiny)
+  AtA = [[dot(At[c], A[d]) if c <= d else None for d in range(nc)] for c in range(nc)]
+  rho = AUGMENTATION / jnp.maximum(max_diag(AtA), tiny)  # in the units of c Q
+  pad = [eye[c] & ~real[c][:, None] for c in range(nc)]  # padded diagonal: stays 1
+  Qs = tuple(tuple((jnp.where(pad[c], 1.0, scale * Q[c][d]) if c == d else scale * Q[c][d])
+                   if c <= d else None for d in range(nc)) for c in range(nc))
+  qs = tuple(scale * qc for qc in q)
+  AtA = tuple(tuple(rho * AtA[c][d] if c <= d else None for d in range(nc)) for c in range(nc))
+  return Qs, qs, scale, AtA
 
 
 def pad_qp(Q, q, A, b, G, h, sizes):
@@ -462,18 +550,19 @@ def _untile(res: Result, layout: Layout) -> Result:
                 cat(res.z)[..., :layout.p], res.y[..., :layout.m])
 
 
-def _solver(layout: Layout, iterations: int, dot):
+def _solver(layout: Layout, iterations: int, dot, stabilize: bool = True):
   return functools.partial(solve_tiled, n_real=layout.n_real, p_real=layout.p_real, m=layout.m,
-                           iterations=iterations, dot=dot)
+                           iterations=iterations, dot=dot, stabilize=stabilize)
 
 
-def solve(Q, q, A, b, G, h, iterations: int, *, tiling: str = TILING, sizes=None) -> Result:
+def solve(Q, q, A, b, G, h, iterations: int, *, tiling: str = TILING, sizes=None,
+          stabilize: bool = True) -> Result:
   """One unpadded QP in XLA (tiles, runs `solve_tiled`, untiles). `vmap` it.
 
   Options as in `solve_batched`.
   """
   layout = layout_for(Q.shape[-1], A.shape[-2], G.shape[-2], tiling, sizes)
-  fn = _solver(layout, iterations, xla_dot)
+  fn = _solver(layout, iterations, xla_dot, stabilize)
   return _untile(fn(*tile_qp(Q, q, A, b, G, h, layout)), layout)
 
 
@@ -491,11 +580,11 @@ def _compiler_params(num_warps):
   return plt.CompilerParams(num_warps=num_warps, num_stages=1)
 
 
-def _pallas_call(tiles, layout, iterations, *, batched, interpret, num_warps):
+def _pallas_call(tiles, layout, iterations, *, batched, interpret, num_warps, stabilize=True):
   """One `pallas_call` on the tiled QP(s): grid (B,) if batched, else a single program."""
   from jax.experimental import pallas as pl
   interpret = jax.default_backend() != "gpu" if interpret is None else interpret
-  solver = _solver(layout, iterations, xla_dot if interpret else pallas_dot)
+  solver = _solver(layout, iterations, xla_dot if interpret else pallas_dot, stabilize)
   leaves, treedef = jax.tree.flatten(tiles)
   nc, nr = len(layout.n_tiles), len(layout.p_tiles)
   out_sizes = list(layout.n_tiles) + list(layout.p_tiles) * 2 + [layout.M]
@@ -522,7 +611,8 @@ def _pallas_call(tiles, layout, iterations, *, batched, interpret, num_warps):
 
 
 def solve_pallas(Q, q, A, b, G, h, iterations: int, *, tiling: str = TILING, sizes=None,
-                 interpret=None, num_warps: int | None = NUM_WARPS) -> Result:
+                 interpret=None, num_warps: int | None = NUM_WARPS,
+                 stabilize: bool = True) -> Result:
   """One unpadded QP through a grid-less `pallas_call` (one program).
 
   Meant to be `vmap`ped: Pallas' batching rule turns the batch axis into the kernel's grid, one
@@ -531,12 +621,13 @@ def solve_pallas(Q, q, A, b, G, h, iterations: int, *, tiling: str = TILING, siz
   """
   layout = layout_for(Q.shape[-1], A.shape[-2], G.shape[-2], tiling, sizes)
   res = _pallas_call(tile_qp(Q, q, A, b, G, h, layout), layout, iterations, batched=False,
-                     interpret=interpret, num_warps=num_warps)
+                     interpret=interpret, num_warps=num_warps, stabilize=stabilize)
   return _untile(res, layout)
 
 
 def solve_batched(Q, q, A, b, G, h, iterations: int, backend: str = "jax", interpret=None, *,
-                  tiling: str = TILING, sizes=None, num_warps: int | None = NUM_WARPS) -> Result:
+                  tiling: str = TILING, sizes=None, num_warps: int | None = NUM_WARPS,
+                  stabilize: bool = True) -> Result:
   """A batch of QPs: Q (B, n, n), q (B, n), A (B, m, n), b (B, m), G (B, p, n), h (B, p).
 
   The "pallas" backend is meant for float32 on a GPU (Triton); "jax" takes any float dtype.
@@ -550,6 +641,8 @@ def solve_batched(Q, q, A, b, G, h, iterations: int, backend: str = "jax", inter
       "pow2" (one tile each: n, p padded to the next power of two).
     sizes: (N, M, P) forces one tile each of these sizes (overrides `tiling`).
     num_warps: Triton warps per program (None: Triton's default, 4).
+    stabilize: the stabilized iteration (module docstring; the default), or qpax's iteration on
+      the QP as given (False).
 
   Returns:
     `Result` with unpadded (B, ·) arrays.
@@ -557,10 +650,10 @@ def solve_batched(Q, q, A, b, G, h, iterations: int, backend: str = "jax", inter
   layout = layout_for(Q.shape[-1], A.shape[-2], G.shape[-2], tiling, sizes)
   tiles = tile_qp(Q, q, A, b, G, h, layout)
   if backend == "jax":
-    res = jax.vmap(_solver(layout, iterations, xla_dot))(*tiles)
+    res = jax.vmap(_solver(layout, iterations, xla_dot, stabilize))(*tiles)
   elif backend == "pallas":
     res = _pallas_call(tiles, layout, iterations, batched=True, interpret=interpret,
-                       num_warps=num_warps)
+                       num_warps=num_warps, stabilize=stabilize)
   else:
     raise ValueError(f"unknown backend {backend!r}; expected 'jax' or 'pallas'")
   return _untile(res, layout)

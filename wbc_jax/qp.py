@@ -23,9 +23,9 @@ A swing foot keeps its rows with zero-force bounds, so shapes never change under
 Cost: Σ_i w_i ‖A_i x − b_i‖² + regularization, built from `Objective`s (mink style: each task
 returns its Hessian and gradient, `build_qp` stacks them).
 
-Solvers (`solve`): qpax's explicit PDIP (the default off a GPU), or `wbc_jax.dense_ip`'s fused fixed-iteration
-Mehrotra solver with sweep-operator inverses, in XLA ("dense") or as one Pallas kernel ("pallas",
-the default for float32 on a GPU).
+Solvers (`solve`): qpax's explicit PDIP, or `wbc_jax.dense_ip`'s fused fixed-iteration Mehrotra
+solver with sweep-operator inverses, stabilized for float32, in XLA ("dense", the default on a CPU)
+or as one Pallas kernel ("pallas", the default for float32 on a GPU).
 """
 
 from __future__ import annotations
@@ -222,10 +222,13 @@ def stack(objectives, inequalities, equality: Constraint) -> QP:
 
 
 class Solution(NamedTuple):
+  """A fixed-iteration solve and what it is judged by (`wbc_jax.controller.rejection`)."""
+
   x: jax.Array  # (n,)
   eq_residual: jax.Array  # () ‖A x − b‖∞
   ineq_violation: jax.Array  # () max(G x − h, 0)
   finite: jax.Array  # () bool
+  gap: jax.Array  # () complementarity of the last iterate, mean(s ∘ z) / max diag Q
 
 
 def solve(qp: QP, iterations: int, solver: str = "auto") -> Solution:
@@ -233,7 +236,9 @@ def solve(qp: QP, iterations: int, solver: str = "auto") -> Solution:
 
   The convergence flag is not used: in float32 qpax's is almost never set at this size even when the
   solution is accurate, so the budget is fixed (a tolerance of 0 never stops the loop early) and the
-  solve is judged by its residuals instead. Under `vmap` all lanes then do the same work.
+  solve is judged by its residuals and its complementarity instead (`Solution`). Under `vmap` all
+  lanes then do the same work. "dense" and "pallas" solve it stabilized (`dense_ip`, module
+  docstring); "qpax" runs its own iteration on the QP as given.
 
   Args:
     qp: one QP (unbatched; `vmap` this function for a batch).
@@ -251,14 +256,21 @@ def solve(qp: QP, iterations: int, solver: str = "auto") -> Solution:
   """
   solver = resolve_solver(solver, qp.Q.dtype)
   if solver == "qpax":
-    x, *_ = qpax.solve_qp(qp.Q, qp.q, qp.A, qp.b, qp.G, qp.h, solver_tol=0.0,
-                          max_iter=iterations)
+    x, s, z, *_ = qpax.solve_qp(qp.Q, qp.q, qp.A, qp.b, qp.G, qp.h, solver_tol=0.0,
+                                max_iter=iterations)
   elif solver == "dense":
-    x = dense_ip.solve(*qp, iterations).x
+    x, s, z, _ = dense_ip.solve(*qp, iterations)
   elif solver == "pallas":
-    x = dense_ip.solve_pallas(*qp, iterations).x
+    x, s, z, _ = dense_ip.solve_pallas(*qp, iterations)
   else:
     raise ValueError(f"unknown QP solver {solver!r}; expected one of {SOLVERS}")
+  return solution(qp, x, s, z)
+
+
+def solution(qp: QP, x: jax.Array, s: jax.Array, z: jax.Array) -> Solution:
+  """The `Solution` of x (n,) for `qp`, with the interior point's slacks s and multipliers z (p,)."""
   eq = jnp.max(jnp.abs(qp.A @ x - qp.b))
   ineq = jnp.max(jnp.maximum(qp.G @ x - qp.h, 0.0))
-  return Solution(x, eq, ineq, jnp.all(jnp.isfinite(x)))
+  curvature = jnp.maximum(jnp.max(jnp.diagonal(qp.Q)), jnp.finfo(qp.Q.dtype).tiny)
+  gap = jnp.mean(s * z) / curvature
+  return Solution(x, eq, ineq, jnp.all(jnp.isfinite(x)), gap)

@@ -87,7 +87,9 @@ class TickOut(NamedTuple):
 
 METRICS = tuple("reward/" + k for k in rewards_lib.TERMS) + (
     "return_no_torque", "dcm_error", "foot_error", "base_dcm_error", "qp_fallback_base",
-    "qp_fallback_oracle", "terminated", "nonfinite")
+    "qp_fallback_oracle", "terminated", "nonfinite") + tuple(
+        f"qp_fallback_{who}_{why}" for who in ("base", "oracle")
+        for why in controller.REJECTION_REASONS)  # 1.0 where that reason rejected the QP
 
 
 def quat_to_mat(q):
@@ -211,8 +213,10 @@ class Tick:
       tau_o, diag_o = self.controller(dyn_true, refs, mu)
       tau_star = jnp.clip(tau_o / alpha, -self.torque_limits, self.torque_limits)
       fallback_oracle = diag_o.fallback.astype(jnp.float32)
+      rejected_oracle = diag_o.rejected.astype(jnp.float32)
     else:
       tau_star, fallback_oracle = jnp.zeros_like(tau_b), jnp.zeros(())
+      rejected_oracle = jnp.zeros((len(controller.REJECTION_REASONS),))
     e_dcm_b, e_foot_b, _ = self.errors(dyn_base, refs)
     e_dcm, e_foot, e_rot = self.errors(dyn_true, refs)
     terminated = rewards_lib.termination(self.dcm_termination, e_dcm, qpos[2], finite,
@@ -235,5 +239,8 @@ class Tick:
         "terminated": terminated,
         "nonfinite": (~finite).astype(jnp.float32),
     })
+    for i, why in enumerate(controller.REJECTION_REASONS):
+      metrics[f"qp_fallback_base_{why}"] = diag_b.rejected[i].astype(jnp.float32)
+      metrics[f"qp_fallback_oracle_{why}"] = rejected_oracle[i]
     return TickOut(planner, tau_b, tau_star, alpha, delay, obs, reward, terminated, metrics,
                    foot_error)
