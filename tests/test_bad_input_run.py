@@ -22,6 +22,7 @@ from train import checkpoint
 from train import envs
 from train import export as export_lib
 from train import ppo as ppo_lib
+from train import api
 from train import run
 from train import trainer
 from train.envs import point_mass
@@ -115,7 +116,7 @@ def test_torn_and_late_metrics_lines_are_dropped(tmp_path, capsys):
   path = tmp_path / "metrics.jsonl"
   rows = [json.dumps({"env_steps": s, "update": i + 1}) for i, s in enumerate((32, 64, 96))]
   path.write_text("\n".join(rows) + "\n" + '{"env_steps": 12')
-  run._truncate_metrics(str(path), 64)
+  api._truncate_metrics(str(path), 64)
   assert [json.loads(l)["env_steps"] for l in path.read_text().splitlines()] == [32, 64]
   assert "dropped 1 unreadable line(s)" in capsys.readouterr().err
 
