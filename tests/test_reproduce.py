@@ -4,8 +4,6 @@ episodes."""
 
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -243,58 +241,8 @@ def test_learning_curves_read_evaluations_else_training_episodes(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------
-# Slow: a CPU smoke run of the whole pipeline, then the Return checked by hand.
-
-SMOKE = ["--robots", "kangaroo", "--methods", "il,bor", "--seeds", "1", "--num-timesteps", "32",
-         "--episodes", "2", "--seconds", "0.25", "--betas", "0.5", "--roughness", "0.01", *TINY]
-
-
-def _reproduce(out):
-  env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-  p = subprocess.run([sys.executable, "-m", "train.reproduce", "--out", str(out), *SMOKE],
-                     cwd=ROOT, env=env, capture_output=True, text=True, timeout=3000)
-  assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
-  return p.stdout
-
-
-@pytest.mark.slow
-def test_smoke_run_fills_every_cell_and_figure_and_a_rerun_trains_nothing(tmp_path):
-  out = tmp_path / "repro"
-  first = _reproduce(out)
-  assert "[train] kangaroo_bor_s0: train (new run)" in first
-  t3 = json.load(open(out / "table3.json"))["robots"]["kangaroo"]
-  for m in ("oracle", "base", "il", "mbc", "bor"):
-    ours = t3[m]["ours"]
-    assert ours is not None and ours["episodes"] == 2, m
-    assert 0 <= ours["success"][0] <= 100 and np.isfinite(ours["dcm_cm"][0]), m
-  assert "not yet measured" not in open(out / "table3.md").read()
-  t4 = json.load(open(out / "table4.json"))["robots"]["kangaroo"]
-  assert all(t4[b][m]["ours"] is not None for b in ("0.5", "1.0") for m in ("mbc", "bor"))
-  terrain = json.load(open(out / "figures" / "uneven_terrain.json"))
-  assert all(terrain[m][r] is not None for m in ("oracle", "il", "bor") for r in ("0.0", "0.01"))
-  for name in ("training_curves", "torque_tracking", "dcm_foot_tracking", "uneven_terrain"):
-    assert os.path.getsize(out / "figures" / f"{name}.png") > 10_000, name
-  trace = json.load(open(out / "figures" / "data" / "trace_kangaroo_bor_s0.json"))
-  j = trace["actuators"].index("right_hip_pitch")
-  assert len(trace["time"]) > 10 and np.isfinite(np.asarray(trace["tau_oracle"])[:, j]).all()
-  assert np.abs(np.asarray(trace["tau_oracle"])).max() > 0  # the oracle's QP ran
-  # The measured DCM minus the planner's is the env's DCM error.
-  err = np.linalg.norm(np.asarray(trace["dcm"]) - np.asarray(trace["dcm_ref"]), axis=-1)
-  np.testing.assert_allclose(err, trace["dcm_error"], atol=1e-4)
-
-  run = out / "runs" / "kangaroo_bor_s0"
-  metrics = (run / "metrics.jsonl").read_text()
-  ckpts = sorted(os.listdir(run / "checkpoints"))
-  export = reproduce.read_export(str(run))
-  evals = {p.name: p.stat().st_mtime_ns for p in (out / "evals").iterdir()}
-  second = _reproduce(out)
-  assert "[train] kangaroo_bor_s0: skipped" in second
-  assert "[train] kangaroo_il_s0: skipped" in second
-  assert "training kangaroo" not in second and "[eval] kangaroo" not in second
-  assert (run / "metrics.jsonl").read_text() == metrics
-  assert sorted(os.listdir(run / "checkpoints")) == ckpts
-  assert reproduce.read_export(str(run)) == export
-  assert {p.name: p.stat().st_mtime_ns for p in (out / "evals").iterdir()} == evals
+# Slow: the Return checked by hand. (The CPU smoke run of the whole pipeline, twice, is
+# notebooks/paper_tables.ipynb's, in tests/test_notebooks.py.)
 
 
 @pytest.mark.slow

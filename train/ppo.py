@@ -284,6 +284,11 @@ class PPO(NamedTuple):
     return ts, rs, metrics
 
 
+# Env metrics whose mean over each update's rollout is logged as `rollout/<name>` (the DCM
+# tracking error ‖e_ξ‖ in m, for the learning curve between evaluations).
+ROLLOUT_MEANS = ("dcm_error",)
+
+
 def sup_target(info: Mapping[str, jax.Array], residual: bool) -> jax.Array:
   """The supervised target of eq. 8: tau* - tau_b (residual) or tau* (direct). (..., nu)."""
   if residual:
@@ -397,6 +402,7 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
       success = next_state.metrics["success"] if "success" in next_state.metrics else truncation
       stats = {"done": next_state.done, "return": ep["return"] * next_state.done,
                "length": ep["length"] * next_state.done, "success": success * next_state.done}
+      stats.update({k: next_state.metrics[k] for k in ROLLOUT_MEANS if k in next_state.metrics})
       return (next_state, policy_carry, next_state.done), (transition, stats)
 
     env_state, carry, start = rollout_state
@@ -450,6 +456,10 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
         normalizer = {k: networks_lib.update_statistics(normalizer[k], whole.transitions.obs[k])
                       for k in obs_keys}
       metrics = jax.tree.map(jnp.mean, metrics)
+      stats = dict(stats)
+      for k in ROLLOUT_MEANS:  # sums over the whole batch's steps
+        if k in stats:
+          metrics[f"rollout/{k}"] = stats.pop(k) / cfg.steps_per_update
       metrics.update({f"episode/{k}": v for k, v in stats.items()})
       metrics["rollout/reward"] = jnp.mean(whole.transitions.reward)
       ts = TrainingState(params=params, opt_state=opt_state, normalizer=normalizer,

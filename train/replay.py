@@ -1,10 +1,11 @@
 """Replay a policy in plain C MuJoCo, with the env's randomization, timing and delay.
 
-    python -m train.replay --policy {DIR,base,oracle} --robot NAME --seconds S [--beta B] \
+    python -m train.replay --policy {DIR,F.onnx,base,oracle} --robot NAME --seconds S [--beta B] \
         [--episodes N] [--seed S] [--json] [--video out.mp4]
 
 DIR is a `train.run` output directory (or its `export/`), as written by
-`train.export.export_policy`. Each episode is one `train.envs.biped.BipedEnv` episode, step for
+`train.export.export_policy`, or an ONNX file of it (`python -m train.export DIR --onnx F.onnx`,
+run with onnxruntime). Each episode is one `train.envs.biped.BipedEnv` episode, step for
 step: the env's own control tick (`train.envs.tick`: keys, commands, noise, planner, base and
 oracle WBC, rewards, termination, observation) runs jitted, and only the physics and the dynamics
 are C MuJoCo's (`mujoco.mj_step` in place of `mjx.step`):
@@ -80,21 +81,29 @@ class Policy:
 
 
 def load_policy(spec: str) -> Policy:
-  """"base", "oracle", or an export directory (a `train.run` DIR or its `export/`).
+  """"base", "oracle", an export directory (a `train.run` DIR or its `export/`), or an ONNX file
+  of `python -m train.export DIR --onnx` (a path ending in .onnx, run with onnxruntime).
 
   Raises:
     ReplayError: `spec` is no scripted policy and no readable export.
   """
   if spec in SCRIPTED:
     return Policy(spec, residual=spec != "oracle")
-  if not os.path.isdir(spec):
-    raise ReplayError(f"--policy {spec!r} is neither one of {SCRIPTED} nor a directory")
+  if spec.endswith(".onnx"):
+    if not os.path.isfile(spec):
+      raise ReplayError(f"--policy {spec!r}: no such ONNX file")
+    d, load = spec, export_lib.load_onnx
+  else:
+    if not os.path.isdir(spec):
+      raise ReplayError(f"--policy {spec!r} is neither one of {SCRIPTED} nor a directory "
+                        "nor an .onnx file")
+    try:
+      d = export_lib.find_export(spec)
+    except FileNotFoundError as e:
+      raise ReplayError(f"--policy: {e}") from None
+    load = export_lib.load_exported
   try:
-    d = export_lib.find_export(spec)
-  except FileNotFoundError as e:
-    raise ReplayError(f"--policy: {e}") from None
-  try:
-    exported = export_lib.load_exported(d)
+    exported = load(d)
     carry = exported.init_carry()
     n = int(exported.config["observation_size"])
     nu = int(exported.config["action_size"])
@@ -440,7 +449,8 @@ def replay(robot: str, policy: str = "base", beta: float = 1.0, seconds: float =
 def main(argv=None) -> int:
   ap = argparse.ArgumentParser(prog="python -m train.replay", description=__doc__.split("\n")[0])
   ap.add_argument("--policy", required=True,
-                  help="base, oracle, or an exported policy (a train.run DIR or its export/)")
+                  help="base, oracle, or an exported policy (a train.run DIR, its export/, or "
+                  "an .onnx file of it)")
   ap.add_argument("--robot", default=None, help="a robot's name or an MJCF biped's path (.xml); "
                   "default: the export's robot, else kangaroo")
   ap.add_argument("--seconds", type=float, default=5.0)
