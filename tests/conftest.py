@@ -7,7 +7,13 @@ Each fixture hands out a small builder function (the tests call it with their ow
   cast         `(tree, dtype) -> tree` of jnp arrays of that dtype.
   random_qps   `(n, m, p, count, seed=0) -> [Q, q, A, b, G, h]`, stacked random QPs
                (test_dense_ip, test_env).
+
+The suite runs on pytest-xdist's workers (`-n auto --dist loadscope` in pyproject.toml): each
+module (or class) runs whole on one worker, and a machine gets one worker per core, at most one
+per `GB_PER_WORKER` of memory.
 """
+
+import os
 
 import jax
 import jax.numpy as jnp
@@ -73,3 +79,15 @@ def cast():
 @pytest.fixture(scope="module")
 def random_qps():
   return _random_qps
+
+
+# A worker holds its modules' compiled programs (up to ~6 GB), a notebook test a kernel beside it.
+GB_PER_WORKER = 8
+
+
+def pytest_xdist_auto_num_workers(config):
+  """`-n auto`: one worker per available core, at most one per GB_PER_WORKER of memory."""
+  cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+  memory_gb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+  return max(1, min(cores or 1, int(memory_gb // GB_PER_WORKER)))
+

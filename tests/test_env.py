@@ -224,7 +224,7 @@ def test_batched_base_and_oracle_solves_do_not_deadlock_on_the_cpu(tmp_path, ran
   script.write_text(_TWO_SOLVES.format(qps=str(qps), fields=_QP_FIELDS))
   try:
     proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
-                          timeout=240)
+                          timeout=600)
   except subprocess.TimeoutExpired:
     pytest.fail("batched \"auto\" solves hung")
   assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-2000:]

@@ -38,8 +38,12 @@ def save(directory: str, training_state: Any, config: Dict[str, Any],
     mngr.wait_until_finished()
   if jax.process_count() == 1:  # one writer sees every file of the step
     path = _step_dir(directory, step)
-    with open(os.path.join(path, MANIFEST), "w") as f:
-      json.dump(_digest(path), f)
+    digest = _digest(path)
+    # Written whole or not at all: a kill mid-write must not leave a truncated manifest.
+    tmp = os.path.join(path, MANIFEST + ".tmp")
+    with open(tmp, "w") as f:
+      json.dump(digest, f)
+    os.replace(tmp, os.path.join(path, MANIFEST))
   return step
 
 
