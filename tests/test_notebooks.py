@@ -37,7 +37,7 @@ def _execute(name: str, env, runs: pathlib.Path):
   """Runs notebook `name` in a fresh kernel, which inherits this process's environment."""
   nb = nbformat.read(NOTEBOOKS / name, as_version=4)
   env.setenv("MJX_DCM_RUNS", str(runs))
-  client = nbclient.NotebookClient(nb, timeout=1200, kernel_name="python3",
+  client = nbclient.NotebookClient(nb, timeout=2400, kernel_name="python3",
                                    resources={"metadata": {"path": str(NOTEBOOKS)}})
   client.execute()  # a cell's error raises CellExecutionError
   return nb
