@@ -10,10 +10,15 @@ Each fixture hands out a small builder function (the tests call it with their ow
 
 The suite runs on pytest-xdist's workers (`-n auto --dist loadscope` in pyproject.toml): each
 module (or class) runs whole on one worker, and a machine gets one worker per core, at most one
-per `GB_PER_WORKER` of memory.
+per `GB_PER_WORKER` of memory. All of them, and the processes they start (CLIs, notebook
+kernels), share one JAX persistent compilation cache for the run (`pytest_configure`): a program
+that several modules build (a robot's env step, an evaluation) compiles once. A
+$JAX_COMPILATION_CACHE_DIR that is set already is used as it is.
 """
 
 import os
+import shutil
+import tempfile
 
 import jax
 import jax.numpy as jnp
@@ -91,3 +96,21 @@ def pytest_xdist_auto_num_workers(config):
   memory_gb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
   return max(1, min(cores or 1, int(memory_gb // GB_PER_WORKER)))
 
+
+
+_RUN_CACHE = "MJX_DCM_TEST_JAX_CACHE"  # the run's own cache folder, removed at its end
+
+
+def pytest_configure(config):
+  """One compilation cache for the whole run. The controller makes it before the workers start,
+  so that they, and every process they start, inherit $JAX_COMPILATION_CACHE_DIR."""
+  if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    path = tempfile.mkdtemp(prefix="mjx_dcm_tests_jax_cache_")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ[_RUN_CACHE] = path
+  # jax read its environment when conftest imported it.
+  jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+
+
+def pytest_unconfigure(config):
+  if not hasattr(config, "workerinput") and os.environ.get(_RUN_CACHE):
+    shutil.rmtree(os.environ.pop(_RUN_CACHE), ignore_errors=True)

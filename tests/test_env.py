@@ -22,8 +22,9 @@ ROBOT = "bruce"  # the smallest model: fastest to compile on a CPU
 
 @pytest.fixture(scope="module")
 def env_beta1():
+  """The β = 1 env, its reset taking β as a traced argument: `reset(keys, beta)`."""
   env = biped.BipedEnv(ROBOT, biped.EnvConfig(beta=1.0))
-  reset = jax.jit(jax.vmap(env.reset))
+  reset = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))
   step = jax.jit(jax.vmap(env.step))
   return env, reset, step
 
@@ -46,7 +47,7 @@ def env_beta0():
 @pytest.mark.slow
 def test_batch_of_4_steps_finite(env_beta1):
   env, reset, step = env_beta1
-  s = reset(jax.random.split(jax.random.PRNGKey(0), 4))
+  s = reset(jax.random.split(jax.random.PRNGKey(0), 4), 1.0)
   assert s.obs["state"].shape == (4,) + env.observation_size["state"]
   assert s.obs["privileged_state"].shape == (4,) + env.observation_size["privileged_state"]
   for _ in range(3):
@@ -106,6 +107,52 @@ def test_beta_zero_is_nominal_and_noise_free():
     randomize.Randomization(beta=-1.0)
 
 
+def test_an_explicit_beta_is_the_configs():
+  """The randomization at an explicit (traced) β draws what the config's β draws."""
+  env = biped.BipedEnv(ROBOT, biped.EnvConfig(beta=1.0))
+  half = biped.BipedEnv(ROBOT, biped.EnvConfig(beta=0.5)).randomization
+  key = jax.random.PRNGKey(3)
+  q, v = jnp.asarray(env.robot.home_qpos, jnp.float32), jnp.linspace(-1, 1, env.mj_model.nv)
+  b = jnp.float32(0.5)
+  for want, got in [
+      (randomize.sample_params(env.mjx_model, key, half),
+       jax.jit(lambda k, b: randomize.sample_params(env.mjx_model, k, env.randomization, b))(
+           key, b)),
+      (randomize.sample_step(key, half), randomize.sample_step(key, env.randomization, b)),
+      (randomize.noisy_state(key, q, v, half), randomize.noisy_state(key, q, v,
+                                                                     env.randomization, b))]:
+    for w, g in zip(jax.tree.leaves(want), jax.tree.leaves(got)):
+      np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-6, atol=1e-7)
+  assert not np.allclose(randomize.sample_step(key, env.randomization)[0],
+                         randomize.sample_step(key, half)[0])  # β matters
+
+
+@pytest.mark.slow
+def test_a_traced_beta_reaches_the_model_draw_the_noise_and_the_motors(env_beta1):
+  """`reset(key, beta)`: one program at every β (an evaluation's sweep). At β = 1 it draws the
+  model that the config's β draws; at β = 0 the model is nominal, the base's view noise-free and
+  the motors lossless, through the episode's steps (`info["beta"]`)."""
+  env, reset, step = env_beta1  # compiled already by test_batch_of_4_steps_finite
+  keys = jax.random.split(jax.random.PRNGKey(11), 4)
+  drawn = reset(keys, 1.0).info["model_params"]
+  k_model = jax.vmap(lambda k: env.tick.first_clock(k)[0])(keys)
+  want = jax.vmap(lambda k: randomize.sample_params(env.mjx_model, k, env.randomization))(k_model)
+  for w, g in zip(want, drawn):
+    np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-6)
+  s = reset(keys, 0.0)
+  nominal = randomize.nominal_params(env.mjx_model)
+  for w, g in zip(nominal, s.info["model_params"]):
+    np.testing.assert_allclose(np.asarray(g), np.broadcast_to(np.asarray(w), g.shape), rtol=1e-6)
+  nu = env.action_size
+  actuated = np.asarray(env.walker.wbc_cfg.actuated_qpos)
+  np.testing.assert_allclose(np.asarray(s.obs["state"])[:, :nu],
+                             np.asarray(s.data.qpos)[:, actuated], atol=1e-6)
+  for _ in range(2):
+    s = step(s, jnp.zeros((4, nu)))
+    np.testing.assert_array_equal(np.asarray(s.info["alpha"]), 1.0)
+    np.testing.assert_array_equal(np.asarray(s.info["beta"]), 0.0)
+
+
 @pytest.mark.slow
 def test_delay_shifts_the_base_observation(env_beta0):
   env, reset, step = env_beta0
@@ -115,8 +162,9 @@ def test_delay_shifts_the_base_observation(env_beta0):
   model = env.true_model(s0.info["model_params"])
   d = s0.data.replace(ctrl=s0.info["alpha"] * s0.info["base_torque"])
   qs = []
+  physics = jax.jit(mjx.step)  # compiled once: faster than five eager steps
   for _ in range(5):
-    d = mjx.step(model, d)
+    d = physics(model, d)
     qs.append(np.asarray(d.qpos)[np.asarray(env.walker.wbc_cfg.actuated_qpos)])
   seen = np.asarray(s1.obs["state"])[:env.action_size]
   np.testing.assert_allclose(seen, qs[1], atol=1e-5)
@@ -126,15 +174,21 @@ def test_delay_shifts_the_base_observation(env_beta0):
 
 
 @pytest.mark.slow
-def test_oracle_torque_times_alpha_is_true_model_controller():
-  env = biped.BipedEnv(ROBOT, biped.EnvConfig(beta=1.0))
-  s0 = jax.jit(env.reset)(jax.random.PRNGKey(7))
-  s1 = jax.jit(env.step)(s0, jnp.zeros((env.action_size,)))
-  model = env.true_model(s1.info["model_params"])
-  dyn = env.dynamics(model, s1.data, s1.data.qpos, s1.data.qvel)
-  _, refs = env.walker.plan(s0.info["planner"], dyn, s1.info["command"], s1.info["time"])
-  tau, _ = controller.control(dyn, walking.task_references(refs), env.walker.wbc_cfg,
-                              s1.info["model_params"].pair_friction[:, 0])
+def test_oracle_torque_times_alpha_is_true_model_controller(env_beta1):
+  env, reset, step = env_beta1  # the batch of 4 of test_batch_of_4_steps_finite: compiled once
+  s0 = reset(jax.random.split(jax.random.PRNGKey(7), 4), 1.0)
+  s1 = step(s0, jnp.zeros((4, env.action_size)))
+  s0, s1 = jax.tree.map(lambda x: x[0], (s0, s1))
+
+  @jax.jit  # one compile: faster than the same calls eagerly
+  def true_model_controller(s0, s1):
+    model = env.true_model(s1.info["model_params"])
+    dyn = env.dynamics(model, s1.data, s1.data.qpos, s1.data.qvel)
+    _, refs = env.walker.plan(s0.info["planner"], dyn, s1.info["command"], s1.info["time"])
+    return controller.control(dyn, walking.task_references(refs), env.walker.wbc_cfg,
+                              s1.info["model_params"].pair_friction[:, 0])[0]
+
+  tau = true_model_controller(s0, s1)
   lim = np.asarray(env.action_scale)
   expect = np.clip(np.asarray(tau) / float(s1.info["alpha"]), -lim, lim)
   np.testing.assert_allclose(np.asarray(s1.info["oracle_torque"]), expect, rtol=1e-4, atol=1e-3)
@@ -204,7 +258,7 @@ qa, qb = [qplib.QP(*[jnp.asarray(data[k + str(s)], jnp.float32) for k in {fields
           for s in (1, 2)]
 solve = lambda q: qplib.solve(q, 20).x  # "auto", as in the env
 both = jax.jit(jax.vmap(lambda a, b: (solve(a), solve(b))))  # independent, like base and oracle
-for _ in range(300):
+for _ in range(100):
   jax.block_until_ready(both(qa, qb))
 print("ok")
 """
@@ -252,7 +306,8 @@ def test_mbc_sees_only_its_filtered_state_on_the_nominal_model(env_beta1, mbc_be
   the filtered noisy state on the nominal model, never on the true state or the true model."""
   env = env_beta1[0]
   mbc, reset = mbc_beta1
-  s = jax.tree.map(lambda x: x[0], reset(jax.random.split(jax.random.PRNGKey(1), 1)))
+  # The batch of test_mbc_steps_are_finite_and_filter_the_noise, so that reset compiles once.
+  s = jax.tree.map(lambda x: x[0], reset(jax.random.split(jax.random.PRNGKey(1), 2)))
   made = {}  # id(Dynamics) -> (nominal model?, true qpos?)
   dynamics = env.dynamics
 

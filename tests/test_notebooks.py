@@ -19,16 +19,12 @@ nbclient = pytest.importorskip("nbclient", reason="needs the notebook extra (nbf
 NOTEBOOKS = pathlib.Path(__file__).resolve().parent.parent / "notebooks"
 
 
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-  """One JAX compilation cache for the module's kernels: a second run of a notebook loads its
-  programs instead of compiling them, as a user's second run does."""
-  return str(tmp_path_factory.mktemp("jax_cache"))
-
-
 @pytest.fixture
-def kernel_env(monkeypatch, cache):
-  for k, v in dict(MJX_DCM_QUICK="1", JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=cache).items():
+def kernel_env(monkeypatch):
+  """The kernels' environment. They inherit the run's JAX compilation cache (conftest.py): a
+  second run of a notebook loads its programs instead of compiling them, as a user's does."""
+  assert os.environ.get("JAX_COMPILATION_CACHE_DIR")
+  for k, v in dict(MJX_DCM_QUICK="1", JAX_PLATFORMS="cpu").items():
     monkeypatch.setenv(k, v)
   return monkeypatch
 

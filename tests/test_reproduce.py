@@ -8,6 +8,7 @@ import os
 import numpy as np
 import pytest
 
+from train import evaluator as evaluator_lib
 from train import reproduce
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -193,7 +194,7 @@ def test_exported_actor_and_mixed_policy_give_the_exports_and_the_oracles_torque
   loaded = export_lib.load_exported(str(tmp_path))
   networks, actor_params, config = evaluate.exported_actor(str(tmp_path))
   assert config["residual"] is True and networks.config == cfg
-  policy = reproduce.mixed_policy(networks)
+  policy = evaluator_lib.mixed_policy(networks)
   tau_star, tau_b = jnp.array([5.0, -1.0, 2.0]), jnp.array([1.0, 1.0, -3.0])
   carry_a, carry_b, carry_o = loaded.init_carry(), policy.init(), policy.init()
   for k in range(3):  # the recurrent carry evolves alike
@@ -201,13 +202,13 @@ def test_exported_actor_and_mixed_policy_give_the_exports_and_the_oracles_torque
     state = types.SimpleNamespace(obs={"state": obs},
                                   info={"oracle_torque": tau_star, "base_torque": tau_b})
     carry_a, want = loaded.policy_fn(carry_a, obs)
-    carry_b, got = policy.step((jnp.array(reproduce.MIX_WEIGHTS["residual"]), actor_params),
+    carry_b, got = policy.step((jnp.array(evaluator_lib.MIX_WEIGHTS["residual"]), actor_params),
                                carry_b, state)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
-    carry_o, oracle = policy.step((jnp.array(reproduce.MIX_WEIGHTS["oracle"]), actor_params),
+    carry_o, oracle = policy.step((jnp.array(evaluator_lib.MIX_WEIGHTS["oracle"]), actor_params),
                                   carry_o, state)
     np.testing.assert_allclose(oracle + tau_b, tau_star, atol=1e-6)  # the env applies τ*
-  _, direct = policy.step((jnp.array(reproduce.MIX_WEIGHTS["direct"]), actor_params),
+  _, direct = policy.step((jnp.array(evaluator_lib.MIX_WEIGHTS["direct"]), actor_params),
                           loaded.init_carry(), state)
   _, mean = loaded.policy_fn(loaded.init_carry(), obs)
   np.testing.assert_allclose(direct + tau_b, mean, rtol=1e-5, atol=1e-5)
@@ -251,7 +252,6 @@ def test_return_is_the_episode_sum_of_every_reward_but_r_tau():
   of the same episodes recorded step by step; and the mixed policy's Oracle applies τ*."""
   import jax
   import jax.numpy as jnp
-  from train import evaluator as evaluator_lib
   from train import networks as networks_lib
   from train.envs import biped
 
@@ -264,28 +264,19 @@ def test_return_is_the_episode_sum_of_every_reward_but_r_tau():
                                         env.action_scale)
   actor = (networks_lib.init_params(networks, jax.random.PRNGKey(0))["policy"],
            {"state": networks_lib.init_statistics(env.observation_size["state"][0])})
-  policy = reproduce.mixed_policy(networks)
+  policy = evaluator_lib.mixed_policy(networks)
   n, length, key = 2, config.episode_length, jax.random.PRNGKey(reproduce.EVAL_SEED_OFFSET)
-  run = evaluator_lib.make_evaluator(env, policy, n, length)
-
-  @jax.jit
-  def record(params, key):
-    """Every step's reward terms, done flag and torques of the evaluator's episodes, unmasked."""
-    first = jax.vmap(env.reset)(jax.random.split(key, n))
-    carry = jax.vmap(lambda _: policy.init())(jnp.arange(n))
-
-    def body(c, _):
-      s, carry = c
-      carry, action = jax.vmap(policy.step, in_axes=(None, 0, 0))(params, carry, s)
-      new = jax.vmap(env.step)(s, action)
-      return (new, carry), (new.reward, new.metrics, new.done, s.info["base_torque"],
-                            s.info["oracle_torque"], new.info["last_torque"])
-
-    return jax.lax.scan(body, (first, carry), None, length=length)[1]
+  # Every step's reward terms, done flag and torques, recorded by the evaluation itself (one
+  # program): until an episode's first `done` its steps are the episode's.
+  record = lambda s, new: (new.reward, new.metrics, new.done, s.info["base_torque"],
+                           s.info["oracle_torque"], new.info["last_torque"])
+  run = evaluator_lib.make_evaluator(env, policy, n, length, record=record)
+  by_time = lambda tree: jax.tree.map(lambda x: np.swapaxes(np.asarray(x), 0, 1), tree)
 
   base = (jnp.zeros(3), actor)
-  metrics = evaluator_lib.paper_metrics(run(base, key), env.dt)
-  reward, m, done, tau_b, tau_star, tau = jax.device_get(record(base, key))
+  episodes = jax.device_get(run(base, key))
+  metrics = evaluator_lib.paper_metrics(episodes, env.dt)
+  reward, m, done, tau_b, tau_star, tau = by_time(episodes.trace)  # each (T, n, ...)
   done = np.asarray(done)  # (T, n)
   assert done.any(axis=0).all(), "every episode should end within the recording"
   last = done.argmax(axis=0)  # the terminating step, included in the episode
@@ -304,6 +295,6 @@ def test_return_is_the_episode_sum_of_every_reward_but_r_tau():
   # Base applies τ_b itself; the mixed Oracle (0, 1, 1) applies τ* (the same program).
   np.testing.assert_allclose(tau[0], np.clip(tau_b[0], -env.action_scale, env.action_scale),
                              atol=1e-4)
-  *_, tau_b, tau_star, tau = jax.device_get(
-      record((jnp.asarray(reproduce.MIX_WEIGHTS["oracle"]), actor), key))
+  *_, tau_b, tau_star, tau = by_time(jax.device_get(
+      run((jnp.asarray(evaluator_lib.MIX_WEIGHTS["oracle"]), actor), key)).trace)
   np.testing.assert_allclose(tau[:50], tau_star[:50], atol=1e-3)

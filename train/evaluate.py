@@ -17,12 +17,10 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 import sys
 import time
-from typing import Optional
+from typing import Any, Dict, Optional
 
-from flax import serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -39,7 +37,8 @@ POLICIES = ("base", "oracle", "mbc")
 
 def scripted_policy(name: str, env) -> evaluator_lib.Policy:
   """Base (zero residual), Oracle (τ*, on a direct-torque env) or MBC (its env ignores the
-  action)."""
+  action), each as a program of its own (`evaluate` runs Base and Oracle through
+  `program` instead)."""
   zeros = jnp.zeros((env.action_size,))
   if name in ("base", "mbc"):
     return evaluator_lib.Policy(lambda: (), lambda params, c, s: (c, zeros))
@@ -49,8 +48,59 @@ def scripted_policy(name: str, env) -> evaluator_lib.Policy:
 
 
 def exported_policy(exported: export_lib.ExportedPolicy) -> evaluator_lib.Policy:
+  """An export's policy with its parameters baked into the program (an ONNX one included)."""
   return evaluator_lib.Policy(exported.init_carry,
                               lambda params, c, s: exported.policy_fn(c, s.obs["state"]))
+
+
+# The compiled evaluation that `program` holds: one at a time, as its programs are large.
+_PROGRAM: Dict[Any, Any] = {}
+
+
+def program(robot: str, config: biped.EnvConfig, network_config=None, episodes: int = 10,
+            record_qpos: bool = False, mbc: bool = False):
+  """(env, networks, jitted evaluation `(params, key, beta) -> Episodes`) of one env.
+
+  The residual env with `evaluator.mixed_policy` (`network_config`'s actor): Base, Oracle and
+  every learned policy of that network share this program, their weights and actor parameters
+  being its `params` (`evaluator.MIX_WEIGHTS`). With `mbc`, MBC's env (`networks` is None).
+  β is an argument too (`BipedEnv.reset`), so a β sweep compiles once; `config.beta` is not
+  part of the program. The last program built is kept: a sequence of evaluations on one env
+  (Oracle, Base, then a trained policy, at every β) compiles once.
+  """
+  config = dataclasses.replace(config, beta=1.0)  # β comes in as an argument
+  key = (robot, config, network_config, int(episodes), bool(record_qpos), bool(mbc))
+  if key not in _PROGRAM:
+    _PROGRAM.clear()
+    if mbc:
+      env, networks = make_env(robot, "mbc", config), None
+      policy = scripted_policy("mbc", env)
+    else:
+      env = make_env(robot, "learned", config, residual=True)
+      networks = networks_lib.make_networks(network_config, env.observation_size,
+                                            env.action_size, env.action_scale)
+      policy = evaluator_lib.mixed_policy(networks)
+    run = evaluator_lib.make_evaluator(env, policy, episodes, config.episode_length, record_qpos)
+    _PROGRAM[key] = (env, networks, run)
+  return _PROGRAM[key]
+
+
+def held_network_config(robot: str, config: biped.EnvConfig, episodes: int,
+                        record_qpos: bool = False):
+  """The network of the held mixed-policy `program` of this env, if any, else the default one:
+  the network that a scripted policy (whose actor weight is 0) evaluates with, so that it shares
+  the program of the trained policies evaluated beside it."""
+  config = dataclasses.replace(config, beta=1.0)
+  for (r, c, net, n, rec, mbc) in _PROGRAM:
+    if (r, c, n, rec, mbc) == (robot, config, int(episodes), bool(record_qpos), False):
+      return net
+  return networks_lib.NetworkConfig()
+
+
+def placeholder_actor(env, networks) -> Any:
+  """Actor parameters and a normalizer for a policy whose actor weight is 0 (Base, Oracle)."""
+  return (networks_lib.init_params(networks, jax.random.PRNGKey(0))["policy"],
+          {"state": networks_lib.init_statistics(env.observation_size["state"][0])})
 
 
 def exported_actor(directory: str):
@@ -68,18 +118,13 @@ def exported_actor(directory: str):
     unused), `(actor params, {"state": normalizer})` as `evaluator.actor_policy` takes them, and
     the export's config.json.
   """
-  with open(os.path.join(directory, "config.json")) as f:
-    config = json.load(f)
-  with open(os.path.join(directory, "params.msgpack"), "rb") as f:
-    blob = serialization.msgpack_restore(f.read())
-  net_cfg = networks_lib.network_config_from_dict(config["network"])
+  exported = export_lib.load_exported(directory)
+  config = exported.config
   n = int(config["observation_size"])
-  networks = networks_lib.make_networks(net_cfg, {"state": (n,), "privileged_state": (n,)},
+  networks = networks_lib.make_networks(exported.network_config,
+                                        {"state": (n,), "privileged_state": (n,)},
                                         int(config["action_size"]), config["action_scale"])
-  std = jnp.asarray(blob["obs_std"])
-  stats = networks_lib.RunningStatistics(count=jnp.ones(()), mean=jnp.asarray(blob["obs_mean"]),
-                                         summed_variance=jnp.zeros_like(std), std=std)
-  return networks, (jax.tree.map(jnp.asarray, blob["policy"]), {"state": stats}), config
+  return networks, exported.params, config
 
 
 def make_env(robot: str, policy: str, config: biped.EnvConfig, residual: Optional[bool] = None):
@@ -107,13 +152,42 @@ def evaluate(robot: str, policy: str = "base", beta: float = 1.0, episodes: int 
   """
   if not episodes >= 1:
     raise ValueError(f"episodes must be at least 1, got {episodes}")
+  if policy not in POLICIES + ("learned",):
+    raise ValueError(f"unknown policy {policy!r}; choose from {POLICIES} or 'learned'")
+  if policy == "learned" and exported is None:
+    raise ValueError("the learned policy needs `exported` (export.load_exported)")
   config = dataclasses.replace(env_config or biped.EnvConfig(), beta=float(beta),
                                episode_seconds=float(seconds))
-  env = make_env(robot, policy, config, residual)
-  pol = exported_policy(exported) if policy == "learned" else scripted_policy(policy, env)
-  run = evaluator_lib.make_evaluator(env, pol, episodes, config.episode_length, record_qpos)
+  key = jax.random.PRNGKey(seed)
+  if policy == "learned" and exported.params is None:
+    # A policy whose parameters are not JAX arrays (an ONNX file): a program of its own.
+    env = make_env(robot, policy, config, residual)
+    run = evaluator_lib.make_evaluator(env, exported_policy(exported), episodes,
+                                       config.episode_length, record_qpos)
+    args = ((), key)
+  elif policy == "mbc":
+    env, _, run = program(robot, config, None, episodes, record_qpos, mbc=True)
+    args = ((), key, jnp.float32(config.beta))
+  else:
+    if policy == "learned":
+      net_cfg, actor_params = exported.network_config, exported.params
+      if residual is None:
+        residual = exported.config.get("residual", True)
+      weights = evaluator_lib.MIX_WEIGHTS["residual" if residual else "direct"]
+    else:
+      net_cfg = held_network_config(robot, config, episodes, record_qpos)
+      weights = evaluator_lib.MIX_WEIGHTS[policy]
+    env, networks, run = program(robot, config, net_cfg, episodes, record_qpos)
+    if policy == "learned":
+      size = exported.config.get("observation_size")
+      if size is not None and int(size) != env.observation_size["state"][0]:
+        raise ValueError(f"the exported policy observes {size} values; {robot}'s env gives "
+                         f"{env.observation_size['state'][0]}")
+    else:
+      actor_params = placeholder_actor(env, networks)
+    args = ((jnp.asarray(weights, jnp.float32), actor_params), key, jnp.float32(config.beta))
   t0 = time.perf_counter()
-  ep = jax.device_get(run((), jax.random.PRNGKey(seed)))
+  ep = jax.device_get(run(*args))
   wall = time.perf_counter() - t0
   out = {"robot": robot, "policy": policy, "beta": beta, "episodes": episodes, "seed": seed,
          "seconds": seconds, **evaluator_lib.paper_metrics(ep, env.dt),

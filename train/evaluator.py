@@ -39,12 +39,15 @@ class Episodes(NamedTuple):
     reward: summed reward.
     metrics: every scalar env metric, summed over the steps each episode ran.
     qpos: (E, T, nq) the true qpos at each step, with `record_qpos` (else None).
+    trace: `record(state, next_state)` of every step, each leaf (E, T, ...), unmasked: the steps
+      after an episode's end are those of its restart (else None).
   """
   steps: jax.Array
   terminated: jax.Array
   reward: jax.Array
   metrics: Dict[str, jax.Array]
   qpos: Optional[jax.Array] = None
+  trace: Any = None
 
 
 def actor_policy(networks: networks_lib.PPONetworks) -> Policy:
@@ -60,17 +63,51 @@ def actor_policy(networks: networks_lib.PPONetworks) -> Policy:
   return Policy(lambda: networks_lib.init_carry(networks.config), step)
 
 
+# (w_actor, w_oracle, w_base) of `mixed_policy` for each policy of the residual env.
+MIX_WEIGHTS = {"base": (0.0, 0.0, 0.0), "oracle": (0.0, 1.0, 1.0), "residual": (1.0, 0.0, 0.0),
+               "direct": (1.0, 0.0, 1.0)}
+
+
+def mixed_policy(networks: networks_lib.PPONetworks) -> Policy:
+  """Every policy of the residual env in one: τ_r = w_actor π(s) + w_oracle τ* − w_base τ_b.
+
+  The env applies clip(τ_b + τ_r): Base is all weights 0 (τ_r = 0), Oracle (0, 1, 1) (the applied
+  torque is τ*, as in the direct-torque env up to float rounding), a residual policy (1, 0, 0)
+  and a direct-torque one such as OR (1, 0, 1). The weights and the actor's parameters are the
+  evaluator's `params` = (weights (3,), (actor params, normalizer)), so one compiled evaluation
+  serves all of them (`train.evaluate.program`).
+  """
+  actor = actor_policy(networks)
+
+  def step(params, carry, state):
+    weights, actor_params = params
+    carry, mean = actor.step(actor_params, carry, state)
+    mean = jnp.where(weights[0] != 0, mean, 0.0)  # an unused actor cannot bring a NaN in
+    return carry, (weights[0] * mean + weights[1] * state.info["oracle_torque"]
+                   - weights[2] * state.info["base_torque"])
+
+  return Policy(actor.init, step)
+
+
 def make_evaluator(env, policy: Policy, num_episodes: int, episode_length: int,
-                   record_qpos: bool = False) -> Callable:
-  """`(params, key) -> Episodes` over `num_episodes` episodes of `env` (a single env)."""
+                   record_qpos: bool = False,
+                   record: Optional[Callable[[Any, Any], Any]] = None) -> Callable:
+  """`(params, key, beta=None) -> Episodes` over `num_episodes` episodes of `env` (a single env).
+
+  `beta`, where given, is passed to `env.reset(key, beta)` as a traced value: the episodes'
+  randomization level (`BipedEnv.reset`), so that one program serves a β sweep.
+  `record(state, next_state)` (one env's states before and after a step) adds its value at every
+  step to `Episodes.trace`.
+  """
   n, length = int(num_episodes), int(episode_length)
   if n < 1 or length < 1:
     raise ValueError(f"an evaluation needs at least one episode of one step, got {n} episodes of "
                      f"{length} steps")
   finite = lambda x: jnp.where(jnp.isfinite(x), x, 0.0)
 
-  def run(params, key):
-    first = jax.vmap(env.reset)(jax.random.split(key, n))
+  def run(params, key, beta=None):
+    reset = env.reset if beta is None else lambda k: env.reset(k, beta)
+    first = jax.vmap(reset)(jax.random.split(key, n))
     carry = jax.vmap(lambda _: policy.init())(jnp.arange(n))
     zero = jnp.zeros((n,))
     sums = jax.tree.map(lambda _: zero, first.metrics)
@@ -78,7 +115,8 @@ def make_evaluator(env, policy: Policy, num_episodes: int, episode_length: int,
     def body(c, _):
       s, carry, alive, ret, sums = c
       carry, action = jax.vmap(policy.step, in_axes=(None, 0, 0))(params, carry, s)
-      s = jax.vmap(env.step)(s, action)
+      prev, s = s, jax.vmap(env.step)(s, action)
+      traced = jax.vmap(record)(prev, s) if record is not None else jnp.zeros(())
       ret = ret + alive * finite(s.reward)
       sums = jax.tree.map(lambda a, m: a + alive * finite(m), sums, s.metrics)
       steps = alive
@@ -86,12 +124,14 @@ def make_evaluator(env, policy: Policy, num_episodes: int, episode_length: int,
       alive = alive * (1.0 - s.done)
       s = jax.tree.map(lambda a, b: jnp.where(
           jnp.reshape(alive > 0, alive.shape + (1,) * (a.ndim - 1)), a, b), s, first)
-      return (s, carry, alive, ret, sums), (steps, qpos)
+      return (s, carry, alive, ret, sums), (steps, qpos, traced)
 
-    (_, _, alive, ret, sums), (steps, qpos) = jax.lax.scan(
+    (_, _, alive, ret, sums), (steps, qpos, traced) = jax.lax.scan(
         body, (first, carry, jnp.ones((n,)), zero, sums), None, length=length)
+    by_episode = lambda x: jnp.swapaxes(x, 0, 1)
     return Episodes(steps=jnp.sum(steps, axis=0), terminated=1.0 - alive, reward=ret,
-                    metrics=sums, qpos=jnp.swapaxes(qpos, 0, 1) if record_qpos else None)
+                    metrics=sums, qpos=by_episode(qpos) if record_qpos else None,
+                    trace=jax.tree.map(by_episode, traced) if record is not None else None)
 
   return jax.jit(run)
 

@@ -23,7 +23,7 @@ import dataclasses
 import json
 import os
 import sys
-from typing import Any, Callable, Dict, NamedTuple, Tuple
+from typing import Any, Callable, Dict, NamedTuple, Optional, Tuple
 
 from flax import serialization
 import jax
@@ -133,10 +133,16 @@ class ExportedPolicy(NamedTuple):
       the raw (unnormalized) actor observation, or a dict with key "state".
     init_carry: `(batch_shape=()) -> carry` of zeros, to call at each episode start.
     config: the export's config.json.
+    network_config: the actor's `networks.NetworkConfig` (None for an ONNX file).
+    params: `(actor params, {"state": normalizer})` as `evaluator.actor_policy` takes them, so
+      that an evaluation can pass them as an argument instead of compiling them in (None for an
+      ONNX file).
   """
   policy_fn: Callable[[Any, Any], Tuple[Any, jax.Array]]
   init_carry: Callable[..., Any]
   config: Dict[str, Any]
+  network_config: Optional[networks_lib.NetworkConfig] = None
+  params: Any = None
 
 
 class _Restored(NamedTuple):
@@ -178,7 +184,7 @@ def load_exported(directory: str) -> ExportedPolicy:
   def init(batch_shape: Tuple[int, ...] = ()) -> Any:
     return networks_lib.init_carry(net_cfg, tuple(batch_shape))
 
-  return ExportedPolicy(policy_fn, init, config)
+  return ExportedPolicy(policy_fn, init, config, net_cfg, (params, {"state": stats}))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -31,8 +31,9 @@ the randomization of Table I at level β, the command drawn anew every 2 s
 under 60% of its standing height, or a non-finite state). The episodes of a policy trained with
 seed s come from `PRNGKey(EVAL_SEED_OFFSET + s)`, a key that training (which draws from seeds s,
 s + 1 and s + 2) never uses; the scripted policies use seed 0's. Every policy that acts through
-the residual env (Base, Oracle, ResRL, IL, OR, BOR) runs in one compiled evaluation per robot,
-β and floor (`mixed_policy`); MBC runs in its own wrapper (`train.envs.mbc`).
+the residual env (Base, Oracle, ResRL, IL, OR, BOR) runs in one compiled evaluation per robot and
+floor, at every β (`evaluate.program`); MBC runs in its own wrapper (`train.envs.mbc`), also one
+program per robot and floor.
 
 A kill at any moment is safe: `train.run` resumes from its newest intact checkpoint, and an
 evaluation or a table is written to a temporary file first and renamed. Rerunning the same
@@ -61,7 +62,6 @@ from train import config as config_lib
 from train import evaluate as evaluate_lib
 from train import evaluator as evaluator_lib
 from train import export as export_lib
-from train import networks as networks_lib
 from train import run as run_lib
 from train.envs import biped
 
@@ -464,31 +464,6 @@ def train_argv(opts: Options, run: Run, action: str) -> List[str]:
 # ---------------------------------------------------------------------------------------------
 # Evaluation.
 
-# (w_actor, w_oracle, w_base) of `mixed_policy` for the policies of the residual env.
-MIX_WEIGHTS = {"base": (0.0, 0.0, 0.0), "oracle": (0.0, 1.0, 1.0), "residual": (1.0, 0.0, 0.0),
-               "direct": (1.0, 0.0, 1.0)}
-
-
-def mixed_policy(networks) -> Any:
-  """Every policy of the residual env in one: τ_r = w_actor π(s) + w_oracle τ* − w_base τ_b.
-
-  The env applies clip(τ_b + τ_r): Base is all weights 0 (τ_r = 0), Oracle (0, 1, 1) (the applied
-  torque is τ*, as in the direct-torque env up to float rounding), a residual policy (1, 0, 0)
-  and a direct-torque one such as OR (1, 0, 1). The weights and the actor's parameters are the
-  evaluator's `params` = (weights (3,), (actor params, normalizer)), so one compiled evaluation
-  serves all of them.
-  """
-  actor = evaluator_lib.actor_policy(networks)
-
-  def step(params, carry, state):
-    weights, actor_params = params
-    carry, mean = actor.step(actor_params, carry, state)
-    return carry, (weights[0] * mean + weights[1] * state.info["oracle_torque"]
-                   - weights[2] * state.info["base_torque"])
-
-  return evaluator_lib.Policy(actor.init, step)
-
-
 class Evaluations:
   """The evaluations of one reproduction: cached on disk per cell, compiled once per env.
 
@@ -501,7 +476,6 @@ class Evaluations:
   def __init__(self, opts: Options, configs: Dict[Tuple[str, str], Any]):
     self.opts = opts
     self.configs = configs
-    self._programs: Dict[Any, Any] = {}
     self._settings: Dict[str, Dict[str, Any]] = {}
 
   def settings(self, robot: str) -> Dict[str, Any]:
@@ -553,19 +527,6 @@ class Evaluations:
     return biped.EnvConfig(**fields, beta=float(cell.beta), episode_seconds=self.opts.seconds,
                            terrain_roughness=float(cell.roughness))
 
-  def _program(self, robot: str, config, network_config):
-    """(env, networks, jitted evaluation of `mixed_policy`) of the residual env, built once."""
-    key = (robot, config, network_config, self.opts.episodes)
-    if key not in self._programs:
-      self._programs.clear()  # cells come grouped by program: keep one at a time
-      env = evaluate_lib.make_env(robot, "learned", config, residual=True)
-      networks = networks_lib.make_networks(network_config, env.observation_size,
-                                            env.action_size, env.action_scale)
-      run = evaluator_lib.make_evaluator(env, mixed_policy(networks), self.opts.episodes,
-                                         config.episode_length)
-      self._programs[key] = (env, networks, run)
-    return self._programs[key]
-
   def evaluate(self, cell: Cell) -> Dict[str, Any]:
     """Evaluates one cell and caches it (`cell_path`).
 
@@ -586,20 +547,22 @@ class Evaluations:
     else:
       if cell.run is None:  # Base or Oracle, with any actor of the runs' network
         cfg = next(c for (r, _), c in self.configs.items() if r == cell.robot)
-        env, networks, run = self._program(cell.robot, config, cfg.network)
-        actor_params = (networks_lib.init_params(networks, jax.random.PRNGKey(0))["policy"],
-                        {"state": networks_lib.init_statistics(env.observation_size["state"][0])})
-        weights = MIX_WEIGHTS[cell.method]
+        env, networks, run = evaluate_lib.program(cell.robot, config, cfg.network,
+                                                  self.opts.episodes)
+        actor_params = evaluate_lib.placeholder_actor(env, networks)
+        weights = evaluator_lib.MIX_WEIGHTS[cell.method]
       else:
         directory = os.path.join(run_dir(self.opts.out, cell.run), "export")
         exported_networks, actor_params, export_config = evaluate_lib.exported_actor(directory)
-        env, networks, run = self._program(cell.robot, config, exported_networks.config)
+        env, networks, run = evaluate_lib.program(cell.robot, config, exported_networks.config,
+                                                  self.opts.episodes)
         if (exported_networks.observation_size["state"] != env.observation_size["state"]
             or exported_networks.action_size != env.action_size):
           raise ValueError(f"{cell.name}: the export does not fit {cell.robot}'s env")
-        weights = MIX_WEIGHTS["residual" if export_config.get("residual", True) else "direct"]
+        weights = evaluator_lib.MIX_WEIGHTS[
+            "residual" if export_config.get("residual", True) else "direct"]
       episodes = run((jnp.asarray(weights, jnp.float32), actor_params),
-                     jax.random.PRNGKey(cell.eval_seed))
+                     jax.random.PRNGKey(cell.eval_seed), jnp.float32(cell.beta))
       metrics = evaluator_lib.paper_metrics(jax.device_get(episodes), env.dt)
     wall = time.perf_counter() - t0
     result = {"identity": ident, **metrics, "wall_time_s": round(wall, 2),

@@ -226,9 +226,13 @@ class BipedEnv:
     return mjx.make_data(model).replace(qpos=self.home_qpos)
 
   # reset / step ----------------------------------------------------------------------------
-  def reset(self, rng: jax.Array) -> State:
+  def reset(self, rng: jax.Array, beta: Optional[jax.Array] = None) -> State:
+    """An episode's first state, drawn at randomization level `beta` (Table I; default
+    `config.beta`). A traced β serves every level with one program (an evaluation's β sweep);
+    it is kept in `info["beta"]` for the episode's steps, and must lie where
+    `EnvConfig(beta=...)` accepts it."""
     with jax.default_matmul_precision("highest"):  # no TF32 in physics, dynamics or the QPs
-      return self._reset(rng)
+      return self._reset(rng, beta)
 
   def step(self, state: State, action: jax.Array) -> State:
     """One control step of Algorithm 1; `action` is τ_r (residual) or τ (direct), (nu,) Nm."""
@@ -241,15 +245,15 @@ class BipedEnv:
       data, q_obs, v_obs = self.physics(model, data, SUBSTEPS - info["delay"])
       return self.finish_step(state, clock, model, data, q_obs, v_obs, tau)
 
-  def _reset(self, rng: jax.Array) -> State:
-    k_model, clock = self.tick.first_clock(rng)
-    params = (randomize.sample_params(self.mjx_model, k_model, self.randomization)
+  def _reset(self, rng: jax.Array, beta: Optional[jax.Array] = None) -> State:
+    k_model, clock = self.tick.first_clock(rng, beta)
+    params = (randomize.sample_params(self.mjx_model, k_model, self.randomization, clock.beta)
               if self.config.randomize_model else randomize.nominal_params(self.mjx_model))
     model = self.true_model(params)
     data = self.home_data(model)
     dyn_true = self.dynamics(model, data, data.qpos, data.qvel)
     planner = self.walker.init(dyn_true, 0.0)
-    qpos_n, qvel_n = self.tick.observe(clock.k_noise, data.qpos, data.qvel)
+    qpos_n, qvel_n = self.tick.observe(clock.k_noise, data.qpos, data.qvel, clock.beta)
     dyn_base = self.dynamics(self.mjx_model, data, qpos_n, qvel_n)
     zeros = jnp.zeros((self.action_size,))
     out = self.tick(clock, planner, dyn_true, dyn_base, params.pair_friction[:, 0], data.qpos,
@@ -269,7 +273,7 @@ class BipedEnv:
     info = state.info
     finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
     dyn_true = self.dynamics(model, data, data.qpos, data.qvel)
-    qpos_n, qvel_n = self.tick.observe(clock.k_noise, q_obs, v_obs)
+    qpos_n, qvel_n = self.tick.observe(clock.k_noise, q_obs, v_obs, clock.beta)
     dyn_base = self.dynamics(self.mjx_model, data, qpos_n, qvel_n)
     # A non-finite state must not leak: the episode ends here, on a clean standing state.
     data = jax.tree.map(lambda new, ok: jnp.where(finite, new, ok), data, self.home_data(model))

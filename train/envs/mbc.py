@@ -12,6 +12,8 @@ against the true state. The filter and the FIFO live in this wrapper's own `info
 
 from __future__ import annotations
 
+from typing import Optional
+
 import jax
 import jax.numpy as jnp
 from mujoco import mjx
@@ -34,8 +36,8 @@ class MBC(Wrapper):
       raise ValueError(f"the MBC filter time constant must be >= 0, got {tc!r}")
     self.filter_time_constant = float(tc)
 
-  def reset(self, rng: jax.Array) -> State:
-    state = self.env.reset(rng)
+  def reset(self, rng: jax.Array, beta: Optional[jax.Array] = None) -> State:
+    state = self.env.reset(rng, beta)
     data, tau_b = state.data, state.info["base_torque"]
     return state.replace(info={
         **state.info, "mbc_qpos": data.qpos, "mbc_qvel": data.qvel,
@@ -58,7 +60,7 @@ class MBC(Wrapper):
     def substep(i, carry):
       d, planner, q_f, v_f, fifo, last = carry
       t_i = info["time"] + i * biped.SIM_DT
-      q_n, v_n = tick.observe(keys[i], d.qpos, d.qvel)
+      q_n, v_n = tick.observe(keys[i], d.qpos, d.qvel, clock.beta)
       q_f = q_f + a * (q_n - q_f)
       q_f = q_f.at[3:7].set(q_f[3:7] / jnp.linalg.norm(q_f[3:7]))
       v_f = v_f + a * (v_n - v_f)

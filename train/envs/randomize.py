@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -108,10 +108,12 @@ def nominal_params(model: mjx.Model) -> ModelParams:
                      model.dof_damping, model.pair_friction)
 
 
-def sample_params(model: mjx.Model, rng: jax.Array, cfg: Randomization) -> ModelParams:
-  """One draw of the model fields of Table I around `model` (the nominal one)."""
+def sample_params(model: mjx.Model, rng: jax.Array, cfg: Randomization,
+                  beta: Optional[jax.Array] = None) -> ModelParams:
+  """One draw of the model fields of Table I around `model` (the nominal one), at level `beta`
+  (default `cfg.beta`; a traced β is not range-checked here, `Randomization` checks it)."""
   k_m, k_f, k_d, k_g = jax.random.split(rng, 4)
-  b = cfg.beta
+  b = cfg.beta if beta is None else beta
   mass_scale = _scale(k_m, model.body_mass.shape, cfg.mass, b)
   mass_scale = mass_scale.at[0].set(1.0)  # the world body
   hinge = jnp.arange(model.nv) >= 6  # the free joint's dofs have no friction or damping to scale
@@ -144,11 +146,13 @@ def domain_randomize(model: mjx.Model, rng: jax.Array, cfg: Randomization = Rand
   return batched, in_axes
 
 
-def sample_step(rng: jax.Array, cfg: Randomization):
-  """(α_decay (), delay in 1 ms substeps () int32) for one control step."""
+def sample_step(rng: jax.Array, cfg: Randomization, beta: Optional[jax.Array] = None):
+  """(α_decay (), delay in 1 ms substeps () int32) for one control step, at level `beta`
+  (default `cfg.beta`)."""
   k_a, k_d = jax.random.split(rng)
   lo, hi = cfg.efficiency
-  alpha = 1.0 + cfg.beta * jax.random.uniform(k_a, (), minval=lo, maxval=hi)
+  b = cfg.beta if beta is None else beta
+  alpha = 1.0 + b * jax.random.uniform(k_a, (), minval=lo, maxval=hi)
   delay = jax.random.randint(k_d, (), cfg.delay_ms[0], cfg.delay_ms[1] + 1)
   return alpha, delay
 
@@ -166,10 +170,12 @@ def _quat_exp(rotvec):
   return jnp.concatenate([jnp.cos(angle / 2)[None], jnp.sin(angle / 2) * axis])
 
 
-def noisy_state(rng: jax.Array, qpos: jax.Array, qvel: jax.Array, cfg: Randomization):
-  """The base policy's view of (qpos (nq,), qvel (nv,)): free joint first, then hinges."""
+def noisy_state(rng: jax.Array, qpos: jax.Array, qvel: jax.Array, cfg: Randomization,
+                beta: Optional[jax.Array] = None):
+  """The base policy's view of (qpos (nq,), qvel (nv,)): free joint first, then hinges; the
+  noise at level `beta` (default `cfg.beta`)."""
   k = jax.random.split(rng, 6)
-  b = cfg.beta
+  b = cfg.beta if beta is None else beta
   n = lambda key, shape, s: b * s * jax.random.normal(key, shape, qpos.dtype)
   pos = qpos[:3] + n(k[0], (3,), cfg.noise_torso_pos)
   quat = _quat_mul(qpos[3:7], _quat_exp(n(k[1], (3,), cfg.noise_torso_rot)))

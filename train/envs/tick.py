@@ -6,7 +6,7 @@ episode the same way, and differ only in how they step the physics and compute t
     clock = tick.next_clock(info)                     # keys, time, command (every 2 s)
     tau = tick.torque(action, info["base_torque"])    # clip(τ_b + τ_r) or clip(τ)
     ... engine: 5 substeps of α·τ at 1 kHz, keeping the true state Δt_delay before the tick ...
-    qpos_n, qvel_n = tick.observe(clock.k_noise, q_obs, v_obs)   # Table I sensor noise
+    qpos_n, qvel_n = tick.observe(clock.k_noise, q_obs, v_obs, clock.beta)  # Table I noise
     ... engine: dyn_true (true model, true state), dyn_base (nominal model, noisy state) ...
     out = tick(clock, planner, dyn_true, dyn_base, ...)    # planner, τ_b, α, Δt, τ*, reward
     info = out.info(clock, tau)
@@ -38,6 +38,8 @@ class Clock(NamedTuple):
     k_step: key of α and Δt_delay of the step that follows the tick.
     t: () time of the tick (s).
     command: (3,) (vx, vy, wz) in effect.
+    beta: () randomization level β of the episode (Table I): the scale of its sensor noise and
+      motor efficiency, and of its model draw at reset.
     extra: further keys of this step for the caller's own streams (`next_clock(extra=n)`).
   """
   rng: jax.Array
@@ -45,6 +47,7 @@ class Clock(NamedTuple):
   k_step: jax.Array
   t: jax.Array
   command: jax.Array
+  beta: jax.Array
   extra: tuple = ()
 
 
@@ -81,7 +84,7 @@ class TickOut(NamedTuple):
         "base_torque": self.base_torque, "oracle_torque": self.oracle_torque,
         "last_torque": tau, "alpha": self.alpha, "delay": self.delay, "time": clock.t,
         "fallback_base": self.metrics["qp_fallback_base"],
-        "fallback_oracle": self.metrics["qp_fallback_oracle"],
+        "fallback_oracle": self.metrics["qp_fallback_oracle"], "beta": clock.beta,
     }
 
 
@@ -132,10 +135,12 @@ class Tick:
   def sample_command(self, rng: jax.Array) -> jax.Array:
     return jax.random.uniform(rng, (3,), minval=self.command_low, maxval=self.command_high)
 
-  def first_clock(self, rng: jax.Array):
-    """(key of the model draw, `Clock` of the tick at t = 0) of an episode started from `rng`."""
+  def first_clock(self, rng: jax.Array, beta: Optional[jax.Array] = None):
+    """(key of the model draw, `Clock` of the tick at t = 0) of an episode started from `rng`,
+    at randomization level `beta` (default: the env's)."""
     k_model, k_cmd, k_noise, k_step, rng = jax.random.split(rng, 5)
-    return k_model, Clock(rng, k_noise, k_step, jnp.zeros(()), self.sample_command(k_cmd))
+    beta = jnp.asarray(self.randomization.beta if beta is None else beta, jnp.float32)
+    return k_model, Clock(rng, k_noise, k_step, jnp.zeros(()), self.sample_command(k_cmd), beta)
 
   def next_clock(self, info: Dict[str, Any], extra: int = 0) -> Clock:
     """The `Clock` of the tick that ends the step starting from `info` (the last tick's), with
@@ -145,7 +150,8 @@ class Tick:
     tick = jnp.round(t / walking.CTRL_DT).astype(jnp.int32)
     command = jnp.where(tick % self.command_period == 0, self.sample_command(k_cmd),
                         info["command"])
-    return Clock(rng, k_noise, k_step, t, command, tuple(more))
+    beta = info["beta"] if "beta" in info else jnp.float32(self.randomization.beta)
+    return Clock(rng, k_noise, k_step, t, command, beta, tuple(more))
 
   def torque(self, action: jax.Array, base_torque: jax.Array, residual: bool) -> jax.Array:
     """The step's torque: clip(τ_b + τ_r) (residual) or clip(τ); a non-finite action is 0."""
@@ -153,9 +159,11 @@ class Tick:
     tau = action + base_torque if residual else action
     return jnp.clip(tau, -self.torque_limits, self.torque_limits)
 
-  def observe(self, k_noise: jax.Array, qpos: jax.Array, qvel: jax.Array):
-    """The base policy's noisy view (qpos (nq,), qvel (nv,)) of the true state."""
-    return randomize.noisy_state(k_noise, qpos, qvel, self.randomization)
+  def observe(self, k_noise: jax.Array, qpos: jax.Array, qvel: jax.Array,
+              beta: Optional[jax.Array] = None):
+    """The base policy's noisy view (qpos (nq,), qvel (nv,)) of the true state, at level `beta`
+    (`Clock.beta`; default: the env's)."""
+    return randomize.noisy_state(k_noise, qpos, qvel, self.randomization, beta)
 
   # Controllers -----------------------------------------------------------------------------
   def controller(self, dyn: dynamics.Dynamics, refs, mu=None):
@@ -208,7 +216,7 @@ class Tick:
     planner, refs = self.walker.plan(planner, dyn_true if dyn_plan is None else dyn_plan,
                                      clock.command, clock.t)
     tau_b, diag_b = self.controller(dyn_base, refs, None)
-    alpha, delay = randomize.sample_step(clock.k_step, self.randomization)
+    alpha, delay = randomize.sample_step(clock.k_step, self.randomization, clock.beta)
     if with_oracle:
       tau_o, diag_o = self.controller(dyn_true, refs, mu)
       tau_star = jnp.clip(tau_o / alpha, -self.torque_limits, self.torque_limits)
