@@ -53,8 +53,11 @@ def test_oracle_base_and_learned_policies_compile_one_evaluation(built):
   n = env.observation_size["state"][0]
   default = networks_lib.NetworkConfig()
   evaluate.evaluate("bruce", "learned", exported=_exported(True, default, n), **kw)
-  evaluate.evaluate("bruce", "learned", exported=_exported(False, default, n), **kw)
-  assert len(programs) == 1  # the same env and network: the same program
+  # Trained with train.params' biped std settings and another critic: the same mean action.
+  trained = networks_lib.NetworkConfig(init_log_std=-3.5, max_log_std=-3.0,
+                                       value_hidden_sizes=(64,))
+  evaluate.evaluate("bruce", "learned", exported=_exported(False, trained, n), **kw)
+  assert len(programs) == 1  # the same env and actor: the same program
   # β is an argument of the program: a β sweep compiles once.
   evaluate.evaluate("bruce", "base", beta=0.5, episodes=2, seconds=0.05)
   assert len(programs) == 1

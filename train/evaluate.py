@@ -69,6 +69,7 @@ def program(robot: str, config: biped.EnvConfig, network_config=None, episodes: 
   (Oracle, Base, then a trained policy, at every β) compiles once.
   """
   config = dataclasses.replace(config, beta=1.0)  # β comes in as an argument
+  network_config = actor_mean_config(network_config)
   key = (robot, config, network_config, int(episodes), bool(record_qpos), bool(mbc))
   if key not in _PROGRAM:
     _PROGRAM.clear()
@@ -83,6 +84,18 @@ def program(robot: str, config: biped.EnvConfig, network_config=None, episodes: 
     run = evaluator_lib.make_evaluator(env, policy, episodes, config.episode_length, record_qpos)
     _PROGRAM[key] = (env, networks, run)
   return _PROGRAM[key]
+
+
+def actor_mean_config(network_config):
+  """`network_config` with the fields that the actor's mean action does not depend on (the
+  critic's layers, the log std's initial value and range) at their defaults: the evaluation of
+  the mean is one program for all of them (None stays None)."""
+  if network_config is None:
+    return None
+  default = networks_lib.NetworkConfig()
+  return dataclasses.replace(network_config, **{
+      k: getattr(default, k)
+      for k in ("value_hidden_sizes", "init_log_std", "min_log_std", "max_log_std")})
 
 
 def held_network_config(robot: str, config: biped.EnvConfig, episodes: int,
