@@ -82,6 +82,22 @@ def test_oracle_base_and_learned_policies_compile_one_evaluation(built):
   assert len(programs) == 4
 
 
+def test_evaluations_that_alternate_between_envs_compile_each_env_once(built):
+  programs, weights = built
+  kw = dict(episodes=2, seconds=0.05)
+  for policy, beta in (("oracle", 1.0), ("mbc", 1.0), ("base", 1.0), ("mbc", 0.5),
+                       ("base", 0.5), ("oracle", 1.0)):
+    evaluate.evaluate("bruce", policy, beta=beta, **kw)
+  assert len(programs) == 2
+  assert [isinstance(p[0], mbc_lib.MBC) for p in programs] == [False, True]
+  # Past `MAX_PROGRAMS` envs, the least recently used program goes.
+  for episodes in range(3, 3 + evaluate.MAX_PROGRAMS):
+    evaluate.evaluate("bruce", "base", beta=1.0, episodes=episodes, seconds=0.05)
+  assert len(programs) == 2 + evaluate.MAX_PROGRAMS
+  evaluate.evaluate("bruce", "mbc", beta=1.0, **kw)
+  assert len(programs) == 3 + evaluate.MAX_PROGRAMS
+
+
 def test_bad_policies_and_mismatched_exports_are_one_line_errors(built):
   with pytest.raises(ValueError, match="unknown policy 'orcale'"):
     evaluate.evaluate("bruce", "orcale", episodes=1, seconds=0.05)

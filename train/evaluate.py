@@ -14,12 +14,13 @@ return (the reward of Table III without R_τ, summed over the episode).
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
 import json
 import math
 import sys
 import time
-from typing import Any, Dict, Optional
+from typing import Any, Optional
 
 import jax
 import jax.numpy as jnp
@@ -53,8 +54,11 @@ def exported_policy(exported: export_lib.ExportedPolicy) -> evaluator_lib.Policy
                               lambda params, c, s: exported.policy_fn(c, s.obs["state"]))
 
 
-# The compiled evaluation that `program` holds: one at a time, as its programs are large.
-_PROGRAM: Dict[Any, Any] = {}
+# The compiled evaluations that `program` holds, the most recently used last: a few, so that
+# evaluations that alternate between envs (the residual env and MBC's, a flat and a rough floor, as
+# `train.reproduce` runs them) compile each env once, without keeping every env ever evaluated.
+_PROGRAM: "collections.OrderedDict[Any, Any]" = collections.OrderedDict()
+MAX_PROGRAMS = 3
 
 
 def program(robot: str, config: biped.EnvConfig, network_config=None, episodes: int = 10,
@@ -65,14 +69,18 @@ def program(robot: str, config: biped.EnvConfig, network_config=None, episodes: 
   every learned policy of that network share this program, their weights and actor parameters
   being its `params` (`evaluator.MIX_WEIGHTS`). With `mbc`, MBC's env (`networks` is None).
   β is an argument too (`BipedEnv.reset`), so a β sweep compiles once; `config.beta` is not
-  part of the program. The last program built is kept: a sequence of evaluations on one env
-  (Oracle, Base, then a trained policy, at every β) compiles once.
+  part of the program. The last `MAX_PROGRAMS` programs used are kept: a sequence of evaluations
+  on one env (Oracle, Base, then a trained policy, at every β) compiles once, and so does each env
+  of evaluations that alternate between envs.
   """
   config = dataclasses.replace(config, beta=1.0)  # β comes in as an argument
   network_config = actor_mean_config(network_config)
   key = (robot, config, network_config, int(episodes), bool(record_qpos), bool(mbc))
-  if key not in _PROGRAM:
-    _PROGRAM.clear()
+  if key in _PROGRAM:
+    _PROGRAM.move_to_end(key)
+  else:
+    while len(_PROGRAM) >= MAX_PROGRAMS:
+      _PROGRAM.popitem(last=False)
     if mbc:
       env, networks = make_env(robot, "mbc", config), None
       policy = scripted_policy("mbc", env)
@@ -104,7 +112,7 @@ def held_network_config(robot: str, config: biped.EnvConfig, episodes: int,
   the network that a scripted policy (whose actor weight is 0) evaluates with, so that it shares
   the program of the trained policies evaluated beside it."""
   config = dataclasses.replace(config, beta=1.0)
-  for (r, c, net, n, rec, mbc) in _PROGRAM:
+  for (r, c, net, n, rec, mbc) in reversed(_PROGRAM):  # the most recently used first
     if (r, c, n, rec, mbc) == (robot, config, int(episodes), bool(record_qpos), False):
       return net
   return networks_lib.NetworkConfig()
