@@ -2,7 +2,8 @@
 # Large-batch BOR on Kangaroo on one GPU: evaluation success against training time, the time to
 # the first update with a warm compilation cache, and training against the env alone at the same
 # batch (docs/results.md, "Training throughput").
-#   OUT=/tmp/out [ADAPTIVE=0] bash benchmarks/train_gpu.sh
+#   OUT=/tmp/out [ADAPTIVE=1] bash benchmarks/train_gpu.sh
+# (a cold start spends about 110 s compiling the update and 76 s the evaluator on an H200)
 set -u
 OUT=${OUT:-/tmp/train_gpu}
 mkdir -p "$OUT"
@@ -11,7 +12,7 @@ sets() { echo "$1" | tr ',' '\n' | sed 's/^/--set /' | tr '\n' ' '; }
 nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null
 quiet() { grep -v "Failed to import"; }
 python3 benchmarks/time_to_success.py --robot kangaroo --num-timesteps 6000000 --num-evals 7 \
-  --timeout 170 --out "$OUT/tts" --config "A:$A,checkpoint_every=20" 2>&1 | quiet | tail -3
+  --timeout 300 --out "$OUT/tts" --config "A:$A,checkpoint_every=20" 2>&1 | quiet | tail -3
 # Its policy, for benchmarks/soak.py --learned kangaroo=$OUT/bor_kangaroo_export
 [ -d "$OUT/tts/A/export" ] && cp -r "$OUT/tts/A/export" "$OUT/bor_kangaroo_export"
 # The same programs again: the persistent cache holds them now.
@@ -19,7 +20,7 @@ python3 -m train.run --robot kangaroo --out /tmp/train_gpu_warm --overwrite --nu
   2>&1 | grep -E "first update|^update" | head -2
 python3 benchmarks/train_throughput.py --robot kangaroo --num-envs 8192 --updates 3 \
   $(sets "${A#num_envs=8192,}") --out "$OUT/throughput.md" 2>&1 | quiet | tail -5
-if [ "${ADAPTIVE:-1}" = 1 ]; then  # the same batch with rsl_rl's adaptive step size
+if [ "${ADAPTIVE:-0}" = 1 ]; then  # the same batch with rsl_rl's adaptive step size
   python3 benchmarks/time_to_success.py --robot kangaroo --num-timesteps 6000000 --num-evals 7 \
     --timeout 150 --out "$OUT/tts2" --config "A_adaptive:$A,learning_rate_schedule=adaptive" \
     2>&1 | quiet | tail -3

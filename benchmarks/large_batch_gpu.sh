@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# BOR on Kangaroo at 8192 envs on one GPU, configuration against configuration: evaluation
+# success against training time, PPO's clip fraction, KL and std per update, and the update's
+# share of the step (docs/results.md, "BOR at 8192 envs on one H200"). Each configuration is one
+# train.run; the env's rollout program is the same for all of them and loads from the persistent
+# compilation cache after the first.
+#   OUT=/tmp/out [RUNS="E8 E4 E4_lr2.5e-4 E4_cap-1.5"] [STEPS=6000000] [TIMEOUT=200] \
+#     bash benchmarks/large_batch_gpu.sh
+set -u
+OUT=${OUT:-/tmp/large_batch}
+RUNS=${RUNS:-"E8 E4 E4_lr2.5e-4 E4_cap-1.5"}
+STEPS=${STEPS:-6000000}
+TIMEOUT=${TIMEOUT:-200}
+mkdir -p "$OUT"
+base="num_envs=8192,unroll_length=16,num_minibatches=16,checkpoint_every=1000"
+preset() {
+  case "$1" in
+    E8) echo "$base,num_updates_per_batch=8" ;;
+    E4) echo "$base,num_updates_per_batch=4" ;;
+    E4_lr2.5e-4) echo "$base,num_updates_per_batch=4,learning_rate=2.5e-4" ;;
+    E4_cap-1.5) echo "$base,num_updates_per_batch=4,network.max_log_std=-1.5" ;;
+    E8_adaptive) echo "$base,num_updates_per_batch=8,learning_rate_schedule=adaptive" ;;
+    *) echo "large_batch_gpu.sh: unknown run $1" >&2; return 1 ;;
+  esac
+}
+nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null
+configs=()
+for r in $RUNS; do configs+=(--config "$r:$(preset "$r")") || exit 2; done
+python3 benchmarks/time_to_success.py --robot kangaroo --num-timesteps "$STEPS" --num-evals 6 \
+  --timeout "$TIMEOUT" --out "$OUT/tts" "${configs[@]}" 2>&1 | grep -v "Failed to import" | tail -8
+for m in "$OUT"/tts/*/metrics.jsonl; do echo "== $m"; python3 -c "
+import json, sys
+rows = [json.loads(l) for l in open(sys.argv[1]) if l.strip()]
+ups = [r for r in rows if 'update' in r]
+print('update steps clip_fraction kl std sup_error rollout_s update_s')
+for r in ups[::6] + ups[-1:]:
+  print(r['update'], r['env_steps'], round(r['policy/clip_fraction'], 3), round(r['policy/kl'], 3),
+        round(r['policy/std'], 2), round(r['policy/sup_error'], 2), round(r['time/rollout_s'], 3),
+        round(r['time/update_s'], 3))" "$m"; done
+rm -rf "$OUT"/tts/*/checkpoints "$OUT"/tts/*/exports "$OUT"/tts/*/tb "$OUT"/tts/*/export
+rm -f "$OUT"/tts/*.log
