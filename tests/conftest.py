@@ -114,3 +114,28 @@ def pytest_configure(config):
 def pytest_unconfigure(config):
   if not hasattr(config, "workerinput") and os.environ.get(_RUN_CACHE):
     shutil.rmtree(os.environ.pop(_RUN_CACHE), ignore_errors=True)
+
+
+# The longest scopes (module, or class in test_notebooks.py), longest first, from the suite's
+# `--durations` on a 2-core CPU: they start first, so that the workers finish together instead of
+# one of them running a 10-minute notebook after the rest is done. pyproject.toml turns off
+# xdist's own order (by the number of tests per scope), which put these single-test scopes last.
+LONGEST_FIRST = (
+    "tests/test_notebooks.py::TestPaperTables",  # ~600 s
+    "tests/test_notebooks.py::TestTrainBor",  # ~450 s
+    "tests/test_notebooks.py::TestCustomRobot",  # ~300 s
+    "tests/test_env.py",  # ~600 s in all, over several tests
+    "tests/test_reproduce.py",
+    "tests/test_ppo_training.py",
+    "tests/test_tick.py",
+    "tests/test_replay.py",
+)
+
+
+def pytest_collection_modifyitems(session, config, items):
+  def rank(item):
+    for i, prefix in enumerate(LONGEST_FIRST):
+      if item.nodeid.startswith(prefix):
+        return i
+    return len(LONGEST_FIRST)
+  items.sort(key=rank)  # stable: the rest keeps its order
