@@ -28,14 +28,6 @@ configs=()
 for r in $RUNS; do configs+=(--config "$r:$(preset "$r")") || exit 2; done
 python3 benchmarks/time_to_success.py --robot kangaroo --num-timesteps "$STEPS" --num-evals 6 \
   --timeout "$TIMEOUT" --out "$OUT/tts" "${configs[@]}" 2>&1 | grep -v "Failed to import" | tail -8
-for m in "$OUT"/tts/*/metrics.jsonl; do echo "== $m"; python3 -c "
-import json, sys
-rows = [json.loads(l) for l in open(sys.argv[1]) if l.strip()]
-ups = [r for r in rows if 'update' in r]
-print('update steps clip_fraction kl std sup_error rollout_s update_s')
-for r in ups[::6] + ups[-1:]:
-  print(r['update'], r['env_steps'], round(r['policy/clip_fraction'], 3), round(r['policy/kl'], 3),
-        round(r['policy/std'], 2), round(r['policy/sup_error'], 2), round(r['time/rollout_s'], 3),
-        round(r['time/update_s'], 3))" "$m"; done
+python3 benchmarks/ppo_stats.py "$OUT"/tts/*/metrics.jsonl --every 6
 rm -rf "$OUT"/tts/*/checkpoints "$OUT"/tts/*/exports "$OUT"/tts/*/tb "$OUT"/tts/*/export
 rm -f "$OUT"/tts/*.log

@@ -27,11 +27,6 @@ if [ "${ADAPTIVE:-0}" = 1 ]; then  # the same batch with rsl_rl's adaptive step 
 fi
 for f in "$OUT"/tts*/*.log; do echo "== $f"; grep -v "^update" "$f" | quiet | tail -4; grep "^update" "$f" | sed -n '1p;$p'; done
 # PPO's clip fraction, KL and step size per update of each run
-for m in "$OUT"/tts*/*/metrics.jsonl; do echo "== $m"; python3 -c "
-import json, sys
-rows = [json.loads(l) for l in open(sys.argv[1]) if l.strip()]
-for r in [r for r in rows if 'update' in r][::5]:
-  print(r['update'], r['env_steps'], round(r.get('policy/clip_fraction', -1), 3),
-        round(r.get('policy/kl', -1), 4), r.get('optimizer/learning_rate'))" "$m"; done
+python3 benchmarks/ppo_stats.py "$OUT"/tts*/*/metrics.jsonl --every 5
 rm -rf "$OUT"/tts*/*/checkpoints "$OUT"/tts*/*/exports "$OUT"/tts*/*/tb "$OUT"/tts*/*/export
 rm -f "$OUT"/tts*/*.log "$OUT"/tts*/rows.jsonl "$OUT"/tts*/*/config.json
