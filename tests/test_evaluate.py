@@ -83,7 +83,7 @@ def test_oracle_base_and_learned_policies_compile_one_evaluation(built):
 
 
 def test_evaluations_that_alternate_between_envs_compile_each_env_once(built):
-  programs, weights = built
+  programs, _ = built
   kw = dict(episodes=2, seconds=0.05)
   for policy, beta in (("oracle", 1.0), ("mbc", 1.0), ("base", 1.0), ("mbc", 0.5),
                        ("base", 0.5), ("oracle", 1.0)):

@@ -306,22 +306,22 @@ def load_onnx(path: str) -> ExportedPolicy:
   except ImportError as e:
     raise ImportError(f"running an ONNX policy needs onnxruntime (pip install onnxruntime): "
                       f"{e}") from None
-  session = onnxruntime.InferenceSession(path, providers=["CPUExecutionProvider"])
-  meta = session.get_modelmeta().custom_metadata_map
+  runtime = onnxruntime.InferenceSession(path, providers=["CPUExecutionProvider"])
+  meta = runtime.get_modelmeta().custom_metadata_map
   if meta.get("format") != ONNX_FORMAT or "export_config" not in meta:
     raise ValueError(f"{path!r} is not an ONNX policy of train.export (its metadata has no "
                      f"format {ONNX_FORMAT!r} and export_config)")
   config = json.loads(meta["export_config"])
   n, nu = int(config["observation_size"]), int(config["action_size"])
-  carry_in = [i for i in session.get_inputs() if i.name != ONNX_INPUTS[0]]
-  carry_out = [o.name for o in session.get_outputs() if o.name != ONNX_OUTPUTS[0]]
+  carry_in = [i for i in runtime.get_inputs() if i.name != ONNX_INPUTS[0]]
+  carry_out = [o.name for o in runtime.get_outputs() if o.name != ONNX_OUTPUTS[0]]
 
   def policy_fn(carry, obs):
     if isinstance(obs, dict):
       obs = obs["state"]
     obs = np.asarray(obs, np.float32)
     feed = {ONNX_INPUTS[0]: obs.reshape(-1, n), **{i.name: c for i, c in zip(carry_in, carry)}}
-    action, *carry = session.run([ONNX_OUTPUTS[0], *carry_out], feed)
+    action, *carry = runtime.run([ONNX_OUTPUTS[0], *carry_out], feed)
     return tuple(carry), action.reshape(obs.shape[:-1] + (nu,))
 
   def init(batch_shape: Tuple[int, ...] = ()) -> Any:
