@@ -90,7 +90,28 @@ def test_backend_defaults_differ_and_flags_win():
   assert run.default_config("kangaroo", "bor", {"num_envs": 32}).num_envs == 32
   from train import params
   gpu = params.ppo_defaults("kangaroo", "gpu")
-  assert gpu["num_envs"] >= 512 and params.ppo_defaults("kangaroo", "cpu")["num_envs"] <= 16
+  assert gpu["num_envs"] >= 2048 and params.ppo_defaults("kangaroo", "cpu")["num_envs"] <= 16
+
+
+def test_batch_settings_follow_the_users_batch():
+  from train import params
+  large = params.ppo_defaults("kangaroo", "gpu")
+  assert (large["unroll_length"], large["num_minibatches"], large["num_updates_per_batch"]) == (
+      16, 16, 8)
+  # A small batch on a GPU trains with the small batch's settings, as a CPU does.
+  for small in (params.ppo_defaults("kangaroo", "gpu", 512),
+                params.ppo_defaults("kangaroo", "gpu", "512"),
+                params.ppo_defaults("kangaroo", "cpu")):
+    assert (small["unroll_length"], small["num_minibatches"],
+            small["num_updates_per_batch"]) == (32, 4, 16)
+  assert params.ppo_defaults("kangaroo", "gpu", 512)["num_envs"] == 512
+  # A large batch on a CPU takes the large batch's settings; the user's own flags still win.
+  cfg = run.default_config("kangaroo", "bor", {"num_envs": 4096, "num_minibatches": 8})
+  assert (cfg.num_envs, cfg.unroll_length, cfg.num_minibatches,
+          cfg.num_updates_per_batch) == (4096, 16, 8, 8)
+  # A batch that is not a number is left to the config's own error.
+  with pytest.raises(config.ConfigError, match="num_envs"):
+    run.default_config("kangaroo", "bor", {"num_envs": "many"})
 
 
 @pytest.mark.parametrize("args,words", [

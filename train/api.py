@@ -104,7 +104,7 @@ def default_config(robot: str, method: str, overrides: Dict[str, Any]) -> ppo_li
   Raises:
     config.ConfigError: an unknown env, key or a bad value.
   """
-  defaults = params.ppo_defaults(robot, jax.default_backend())
+  defaults = params.ppo_defaults(robot, jax.default_backend(), overrides.get("num_envs"))
   return ppo_lib.make_config(method, robot, **{**defaults, **overrides})
 
 

@@ -1,9 +1,10 @@
 """Training defaults per env and per JAX backend (as MuJoCo Playground's `locomotion_params`).
 
-`ppo_defaults(robot, backend)` gives the `PPOConfig` overrides that `train.run` applies under the
-user's own flags: the env's settings, then those of the backend (`jax.default_backend()`): a CPU
-trains a handful of envs, for tests and a first look; a GPU trains thousands, with the rollout,
-minibatches, epochs and step size chosen for that batch (docs/results.md, "Training throughput").
+`ppo_defaults(robot, backend, num_envs)` gives the `PPOConfig` overrides that `train.run` applies
+under the user's own flags: the env's settings, the batch of the backend (`jax.default_backend()`)
+or the user's own, and the rollout, minibatches, epochs and step size chosen for that batch: a CPU
+trains a handful of envs, for tests and a first look; a GPU trains thousands (docs/results.md,
+"BOR at 8192 envs on one H200").
 """
 
 from __future__ import annotations
@@ -25,20 +26,49 @@ BIPED = {
     "eval_episodes": 128,
 }
 
-# Per backend. The paper trains one env with many gradient steps per sample; a CPU keeps that
-# ratio with 16 epochs of 4 minibatches (64 Adam steps per rollout) on a few envs.
-BIPED_BACKEND = {
-    "cpu": {"num_envs": 8, "unroll_length": 32, "num_minibatches": 4,
-            "num_updates_per_batch": 16, "learning_rate": 5e-4},
-    "gpu": {"num_envs": 512, "unroll_length": 32, "num_minibatches": 4,
-            "num_updates_per_batch": 16, "learning_rate": 5e-4},
-}
+# Per batch: the rollout, minibatches and epochs that a batch of B envs trains best with
+# (docs/results.md, "BOR at 8192 envs" and "Training: large batch"). The paper trains one env with
+# many gradient steps per sample; a few envs (a CPU, or a small GPU run) keep that ratio with 16
+# epochs of 4 minibatches of 32-step sequences (64 Adam steps per rollout), which reached 85%
+# success after 3M steps at 512 envs. From 2048 envs on, 16-step sequences in 16 minibatches
+# of 8 epochs reach 80% in less training time (109 s at 8192 envs on one H200, against about
+# 150 s for the small preset at 512 envs).
+SMALL_BATCH = {"unroll_length": 32, "num_minibatches": 4, "num_updates_per_batch": 16,
+               "learning_rate": 5e-4}
+LARGE_BATCH = {"unroll_length": 16, "num_minibatches": 16, "num_updates_per_batch": 8,
+               "learning_rate": 5e-4}
+LARGE_BATCH_FROM = 2048
 
-def ppo_defaults(robot: str, backend: str | None = None) -> Dict[str, Any]:
+# Per backend, the batch: a CPU trains a handful of envs, a GPU thousands.
+BIPED_NUM_ENVS = {"cpu": 8, "gpu": 8192}
+
+
+def batch_defaults(num_envs: int) -> Dict[str, Any]:
+  """The rollout, minibatch, epoch and step-size settings for a batch of `num_envs` envs."""
+  return dict(LARGE_BATCH if num_envs >= LARGE_BATCH_FROM else SMALL_BATCH)
+
+
+def ppo_defaults(robot: str, backend: str | None = None,
+                 num_envs: Any = None) -> Dict[str, Any]:
   """`PPOConfig` overrides (dotted keys) for env `robot` on JAX backend `backend` ({} for an env
-  without recommended settings). Every biped (a `robots` name or an MJCF path) shares one set."""
-  if envs.is_biped(robot):
-    out = dict(BIPED)
-    out.update(BIPED_BACKEND.get(backend, BIPED_BACKEND["gpu"] if backend else {}))
+  without recommended settings). Every biped (a `robots` name or an MJCF path) shares one set.
+
+  Args:
+    robot: env name.
+    backend: `jax.default_backend()` ("cpu", "gpu", ...; None: no batch settings); an
+      accelerator other than the CPU takes the GPU's batch.
+    num_envs: the user's batch, if they chose one: the batch settings follow it (an int, or a
+      string of one; anything else is left to the config's validation).
+  """
+  if not envs.is_biped(robot):
+    return {}
+  out = dict(BIPED)
+  if backend is None and num_envs is None:
     return out
-  return {}
+  try:
+    batch = int(num_envs)
+  except (TypeError, ValueError):
+    batch = BIPED_NUM_ENVS.get(backend, BIPED_NUM_ENVS["gpu"])
+  out["num_envs"] = batch
+  out.update(batch_defaults(batch))
+  return out
