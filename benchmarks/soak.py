@@ -149,12 +149,17 @@ def soak(robot: str, beta: float, policies, learned, steps: int, envs: int, chun
     mem1 = _memory()
     total = {k: float(v) for k, v in total.items()}
     n = total["steps"]
-    rows.append({"robot": robot, "beta": beta, "policy": name, "envs": envs,
+    rows.append({**total, "robot": robot, "beta": beta, "policy": name, "envs": envs,
                  "steps": int(n), "compile_s": compile_s,
                  "steps_per_s": (n - envs * chunk) / wall if n_chunks > 1 else float("nan"),
-                 "mem_start_mib": mem0, "mem_end_mib": mem1, **total})
+                 "mem_start_mib": mem0, "mem_end_mib": mem1})
     print(_row(rows[-1]), flush=True)
   return rows
+
+
+def _mib(v: float) -> str:
+  """MiB in use, or "-" where the backend reports none (a CPU)."""
+  return "-" if math.isnan(v) else f"{v:.0f}"
 
 
 def _row(r) -> str:
@@ -166,7 +171,7 @@ def _row(r) -> str:
           f"{int(r['nonfinite_state'])} / {int(r['nonfinite_torque'])} / "
           f"{int(r['nonfinite_obs'])} / {int(r['nonfinite_action'])} | {fallbacks} | "
           f"{per_k('term_dcm'):.2f} / {per_k('term_fall'):.2f} / {per_k('term_nonfinite'):.2f} "
-          f"| {per_k('time_limit'):.2f} | {r['mem_start_mib']:.0f} → {r['mem_end_mib']:.0f} | "
+          f"| {per_k('time_limit'):.2f} | {_mib(r['mem_start_mib'])} → {_mib(r['mem_end_mib'])} | "
           f"{r['steps_per_s']:,.0f} |")
 
 
