@@ -21,6 +21,7 @@ import jax.numpy as jnp
 from train import evaluator as evaluator_lib
 from train import networks as networks_lib
 from train import ppo as ppo_lib
+from train import traces
 
 
 def make_training_evaluator(env, networks: networks_lib.PPONetworks,
@@ -97,8 +98,12 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
   # The two halves of an update compile ahead of time, side by side and beside the envs' reset
   # (XLA compiles off the GIL); on one device from the reset's shapes, before it has run.
   if ppo.mesh is None:
-    compiles = start_compiles(ppo, ts, jax.eval_shape(ppo.reset, reset_key))
-    rs = ppo.reset(reset_key)
+    # With the persistent compilation cache on, the traced programs are kept beside it.
+    key = (traces.fingerprint(ppo_lib.config_to_dict(cfg), traces.robot_digest(env))
+           if traces.folder() is not None else None)
+    reset = traces.Program(jax.jit(ppo.reset), (reset_key,), "reset", traces.folder(), key)
+    compiles = start_compiles(ppo, ts, reset.out_shape, key)
+    rs = ppo.place(reset.compile()(reset_key))
   else:
     rs = ppo.reset(reset_key)
     compiles = start_compiles(ppo, ts, rs)
@@ -191,6 +196,7 @@ class _BackgroundCompile:
   """Compiles `fn(*example_args)` ahead of time on a daemon thread."""
 
   def __init__(self, fn: Callable, *example_args):
+    """`fn` jitted with `example_args`, or a `traces.Program` (no arguments)."""
     self.fn = fn
     self.compile_s = float("nan")
     self._result = None
@@ -201,7 +207,10 @@ class _BackgroundCompile:
 
   def _run(self, *args):
     try:
-      self._result = self.fn.lower(*args).compile()
+      if isinstance(self.fn, traces.Program):
+        self._result = self.fn.compile()
+      else:
+        self._result = self.fn.lower(*args).compile()
     except Exception as e:  # pylint: disable=broad-except  (re-raised by `compiled`)
       self._error = e
     self.compile_s = time.perf_counter() - self._t0
@@ -216,12 +225,19 @@ class _BackgroundCompile:
     return self._result
 
 
-def start_compiles(ppo: ppo_lib.PPO, ts: ppo_lib.TrainingState, rs: ppo_lib.RolloutState):
+def start_compiles(ppo: ppo_lib.PPO, ts: ppo_lib.TrainingState, rs: ppo_lib.RolloutState,
+                   trace_key: Optional[str] = None):
   """Background compiles of `ppo.rollout_step` and `ppo.update_step` for these states (`rs`
-  may be its `jax.eval_shape`); `.compiled()` waits for each."""
-  rollout_shape = jax.eval_shape(ppo.rollout_step, ts, rs)
-  return (_BackgroundCompile(ppo.rollout_step, ts, rs),
-          _BackgroundCompile(ppo.update_step, ts, rollout_shape[0], rollout_shape[2]))
+  may be its `jax.eval_shape`); `.compiled()` waits for each. With `trace_key`
+  (`traces.fingerprint`) and the persistent compilation cache on, their traced programs are
+  kept on disk (`train.traces`) and a later run with the same key does not trace them again."""
+  folder = traces.folder() if trace_key is not None else None
+  rollout = traces.Program(ppo.rollout_step, (ts, rs), "rollout_step", folder, trace_key)
+  rollout_compile = _BackgroundCompile(rollout)  # XLA compiles off the GIL: the update's trace
+  rollout_shape = rollout.out_shape              # runs meanwhile
+  update = traces.Program(ppo.update_step, (ts, rollout_shape[0], rollout_shape[2]),
+                          "update_step", folder, trace_key)
+  return rollout_compile, _BackgroundCompile(update)
 
 
 def compile_steps(ppo: ppo_lib.PPO, ts: ppo_lib.TrainingState, rs: ppo_lib.RolloutState):

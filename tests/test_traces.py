@@ -1,0 +1,118 @@
+"""train.traces: a kept program computes what tracing does, and another key, other shapes or a
+damaged file give a fresh trace, never a wrong program."""
+
+import logging
+import typing
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from train import envs
+from train import ppo as ppo_lib
+from train import trainer
+from train import traces
+
+
+class State(typing.NamedTuple):
+  x: jax.Array
+  n: jax.Array
+
+
+@jax.jit
+def step(s: State, k: jax.Array):
+  return State(s.x * 2.0 + k, s.n + 1), {"sum": jnp.sum(s.x)}
+
+
+def _args(size=3):
+  return State(jnp.arange(float(size)), jnp.int32(0)), jnp.float32(0.5)
+
+
+def _files(folder):
+  return sorted(folder.glob(f"*{traces.SUFFIX}"))
+
+
+def test_a_kept_program_loads_and_computes_what_tracing_does(tmp_path):
+  args = _args()
+  first = traces.Program(step, args, "step", str(tmp_path), "key")
+  assert not first.loaded and len(_files(tmp_path)) == 1
+  second = traces.Program(step, args, "step", str(tmp_path), "key")
+  assert second.loaded
+  want = step(*args)
+  for program in (first, second):
+    got = program.compile()(*args)
+    assert isinstance(got[0], State)
+    jax.tree.map(np.testing.assert_array_equal, got, want)
+  assert jax.tree.structure(second.out_shape) == jax.tree.structure(want)
+  assert [a.shape for a in jax.tree.leaves(second.out_shape)] == [
+      a.shape for a in jax.tree.leaves(want)]
+
+
+def test_another_key_or_other_shapes_trace_anew(tmp_path):
+  traces.Program(step, _args(), "step", str(tmp_path), "key")
+  assert not traces.Program(step, _args(), "step", str(tmp_path), "another key").loaded
+  longer = _args(4)
+  program = traces.Program(step, longer, "step", str(tmp_path), "key")
+  assert not program.loaded
+  np.testing.assert_array_equal(program.compile()(*longer)[0].x, step(*longer)[0].x)
+  assert len(_files(tmp_path)) == 3
+
+
+def test_a_damaged_file_is_traced_again_with_a_warning(tmp_path, caplog):
+  args = _args()
+  traces.Program(step, args, "step", str(tmp_path), "key")
+  (path,) = _files(tmp_path)
+  path.write_bytes(b"not a program")
+  with caplog.at_level(logging.WARNING, logger="train.traces"):
+    program = traces.Program(step, args, "step", str(tmp_path), "key")
+  assert not program.loaded and "traced as usual" in caplog.text
+  np.testing.assert_array_equal(program.compile()(*args)[0].x, step(*args)[0].x)
+
+
+def test_without_a_folder_nothing_is_kept(tmp_path):
+  program = traces.Program(step, _args(), "step", None, "key")
+  assert not program.loaded and not _files(tmp_path)
+  np.testing.assert_array_equal(program.compile()(*_args())[0].x, step(*_args())[0].x)
+
+
+def test_the_fingerprint_follows_config_and_robot():
+  import robots  # pylint: disable=import-outside-toplevel
+  key = traces.fingerprint({"num_envs": 4}, "robot")
+  assert key == traces.fingerprint({"num_envs": 4}, "robot")
+  assert key != traces.fingerprint({"num_envs": 8}, "robot")
+  assert key != traces.fingerprint({"num_envs": 4}, "another robot")
+
+  class Env(typing.NamedTuple):
+    robot: typing.Any
+
+  kangaroo = traces.robot_digest(Env(robots.load("kangaroo")))
+  assert kangaroo == traces.robot_digest(Env(robots.load("kangaroo")))
+  assert kangaroo != traces.robot_digest(Env(robots.load("bruce")))
+
+
+def test_a_second_training_run_loads_every_program_and_trains_the_same(tmp_path, monkeypatch):
+  monkeypatch.setattr(traces, "folder", lambda: str(tmp_path))
+  loaded = []
+  original = traces.Program.__init__
+
+  def spy(self, *a, **kw):
+    original(self, *a, **kw)
+    loaded.append((self.name, self.loaded))
+
+  monkeypatch.setattr(traces.Program, "__init__", spy)
+  cfg = ppo_lib.make_config("bor", num_envs=4, unroll_length=8, num_minibatches=2,
+                            episode_length=20, num_timesteps=4 * 8 * 2,
+                            **{"network.lstm_sizes": (16, 16),
+                               "network.policy_hidden_sizes": (32,),
+                               "network.value_hidden_sizes": (32, 32)})
+  env = envs.make("point_mass_oracle", residual=cfg.residual)
+  first = trainer.train(env, cfg)
+  assert sorted(loaded) == [("reset", False), ("rollout_step", False), ("update_step", False)]
+  assert len(_files(tmp_path)) == 3
+  loaded.clear()
+  second = trainer.train(env, cfg)
+  assert sorted(loaded) == [("reset", True), ("rollout_step", True), ("update_step", True)]
+  for a, b in zip(first.metrics, second.metrics):
+    assert a["loss/total"] == b["loss/total"] and a["env_steps"] == b["env_steps"]
+  jax.tree.map(np.testing.assert_array_equal, first.training_state.params,
+               second.training_state.params)

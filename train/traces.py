@@ -1,0 +1,190 @@
+"""Traced training programs kept on disk (`jax.export`), so that a warm start skips tracing.
+
+JAX's persistent compilation cache spares a second run XLA's compile, but not the tracing and
+lowering before it: every run traces the env (MJX, the planner, both QPs) into a jaxpr and lowers
+it to StableHLO, and that was most of a warm start (docs/results.md, "Training: time to the first
+update"). `Program` keeps a jitted function's exported StableHLO for one set of argument shapes in
+a folder beside the compilation cache: the first run traces, exports and saves it; a later run
+with the same fingerprint loads it and compiles it, which the persistent cache then answers.
+
+The fingerprint (`fingerprint`) covers what the traced program depends on: the source of this
+project's packages, the versions of JAX, jaxlib, MuJoCo and MJX, the backend and device kind,
+JAX's precision flags, the run's config, the robot (its compiled MuJoCo model and its metadata),
+and the arguments' tree and shapes. Anything that cannot be exported, saved or loaded falls back
+to tracing as usual, logged once per program.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import logging
+import os
+import pathlib
+import pickle
+import tempfile
+from typing import Any, Callable, Optional, Sequence
+
+import jax
+from jax import export
+
+log = logging.getLogger(__name__)
+
+PACKAGES = ("train", "wbc_jax", "mjx_dcm", "robots")
+SUFFIX = ".jaxexport"
+# The fused QP kernel's Triton call has no compatibility guarantee across JAX versions; a kept
+# program is only loaded by the same versions (`fingerprint`), so it needs none.
+DISABLED_CHECKS = (export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton"),)
+# Saved programs kept per folder (the most recently used); each holds one program's StableHLO.
+MAX_FILES = 64
+
+
+@functools.lru_cache(maxsize=1)
+def source_digest() -> str:
+  """SHA-256 of every Python file of this project's packages (path and content)."""
+  root = pathlib.Path(__file__).resolve().parent.parent
+  h = hashlib.sha256()
+  for pkg in PACKAGES:
+    for path in sorted((root / pkg).rglob("*.py")):
+      h.update(str(path.relative_to(root)).encode())
+      h.update(path.read_bytes())
+  return h.hexdigest()
+
+
+def _versions() -> str:
+  import jaxlib  # pylint: disable=import-outside-toplevel
+  import mujoco  # pylint: disable=import-outside-toplevel
+  try:
+    from mujoco import mjx  # pylint: disable=import-outside-toplevel
+    mjx_version = getattr(mjx, "__version__", "")
+  except ImportError:
+    mjx_version = ""
+  device = jax.devices()[0]
+  return "|".join([jax.__version__, jaxlib.__version__, mujoco.__version__, mjx_version,
+                   jax.default_backend(), device.device_kind, str(jax.config.jax_enable_x64),
+                   str(jax.config.jax_default_matmul_precision)])
+
+
+def robot_digest(env) -> str:
+  """SHA-256 of the env's robot: its compiled MuJoCo model and its metadata ("" if none)."""
+  robot = getattr(getattr(env, "unwrapped", env), "robot", None)
+  if robot is None:
+    return ""
+  return hashlib.sha256(pickle.dumps(robot)).hexdigest()
+
+
+def fingerprint(*parts: Any) -> str:
+  """The key of a run's programs: sources, versions, device, and `parts` (e.g. the config dict
+  and `robot_digest`), each by its `repr`."""
+  h = hashlib.sha256()
+  for part in (source_digest(), _versions(), *parts):
+    h.update(repr(part).encode())
+    h.update(b"\0")
+  return h.hexdigest()
+
+
+def _signature(args) -> str:
+  """The arguments' tree (by its pickle: node data such as MJX's static arrays print with their
+  addresses) and their shapes, dtypes and weak types."""
+  leaves, tree = jax.tree.flatten(args)
+  avals = [(tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False))) for x in leaves]
+  return repr((hashlib.sha256(pickle.dumps(tree)).hexdigest(), avals))
+
+
+class Program:
+  """The program of jitted `fn` for arguments shaped as `args`, to compile.
+
+  Attributes:
+    out_shape: the outputs' tree of `jax.ShapeDtypeStruct`.
+    loaded: True if the program came from `folder` (no tracing ran).
+  """
+
+  def __init__(self, fn: Callable, args: Sequence[Any], name: str,
+               folder: Optional[str], key: Optional[str]):
+    self._fn, self._args, self.name = fn, tuple(args), name
+    self._exported = None
+    self.loaded = False
+    self._in_tree = jax.tree.structure(self._args)
+    if folder is not None and key is not None:
+      try:
+        self._exported, self._out_tree = self._load_or_export(folder, key)
+      except Exception as e:  # pylint: disable=broad-except  (any failure: trace as usual)
+        log.warning("%s: traced as usual, not kept on disk (%s: %s)", name, type(e).__name__,
+                    str(e).splitlines()[0] if str(e) else "")
+        self._exported = None
+    if self._exported is None:
+      self.out_shape = jax.eval_shape(fn, *self._args)
+    else:
+      self.out_shape = jax.tree.unflatten(self._out_tree, [
+          jax.ShapeDtypeStruct(a.shape, a.dtype) for a in self._exported.out_avals])
+
+  def _load_or_export(self, folder: str, key: str):
+    digest = hashlib.sha256((key + _signature(self._args)).encode()).hexdigest()[:32]
+    path = os.path.join(folder, f"{self.name}-{digest}{SUFFIX}")
+    if os.path.exists(path):
+      with open(path, "rb") as f:
+        blob = pickle.load(f)
+      os.utime(path)  # most recently used
+      self.loaded = True
+      return export.deserialize(blob["exported"]), blob["out_tree"]
+    in_tree, fn = self._in_tree, self._fn
+    out_tree = []
+
+    def flat(*leaves):
+      out = fn(*jax.tree.unflatten(in_tree, leaves))
+      out_leaves, tree = jax.tree.flatten(out)
+      out_tree.append(tree)
+      return out_leaves
+
+    exported = export.export(jax.jit(flat), disabled_checks=DISABLED_CHECKS)(
+        *jax.tree.leaves(self._args))
+    # The tree as a later run unpickles it (its node data's pickle can change in a round trip),
+    # so that programs whose arguments are these outputs get the same signature now and then.
+    tree = pickle.loads(pickle.dumps(out_tree[0]))
+    blob = {"exported": exported.serialize(), "out_tree": tree}
+    os.makedirs(folder, exist_ok=True)
+    with tempfile.NamedTemporaryFile(dir=folder, suffix=".tmp", delete=False) as f:
+      pickle.dump(blob, f)
+    os.replace(f.name, path)
+    _prune(folder)
+    return exported, tree
+
+  def compile(self) -> Callable:
+    """The compiled program: `(*args) -> outputs`, trees as `fn`'s."""
+    if self._exported is not None:
+      try:
+        exported = self._exported
+
+        def program(*leaves):
+          return exported.call(*leaves)
+
+        # Named as the traced function, so that its compilation cache entry is too.
+        program.__name__ = program.__qualname__ = self.name
+        compiled = jax.jit(program).lower(*jax.tree.leaves(self._args)).compile()
+      except Exception as e:  # pylint: disable=broad-except  (trace as usual)
+        log.warning("%s: the kept program did not compile, traced as usual (%s)", self.name,
+                    type(e).__name__)
+        self._exported = None
+    if self._exported is None:
+      return self._fn.lower(*self._args).compile()
+    out_tree = self._out_tree
+
+    def call(*args):
+      return jax.tree.unflatten(out_tree, compiled(*jax.tree.leaves(args)))
+
+    return call
+
+
+def _prune(folder: str):
+  """Keeps the `MAX_FILES` most recently used programs in `folder`."""
+  files = sorted(pathlib.Path(folder).glob(f"*{SUFFIX}"), key=lambda p: p.stat().st_mtime,
+                 reverse=True)
+  for p in files[MAX_FILES:]:
+    p.unlink(missing_ok=True)
+
+
+def folder() -> Optional[str]:
+  """The programs' folder beside JAX's persistent compilation cache; None while it is off."""
+  if not jax.config.jax_enable_compilation_cache or not jax.config.jax_compilation_cache_dir:
+    return None
+  return os.path.join(jax.config.jax_compilation_cache_dir, "traces")
