@@ -101,18 +101,26 @@ def test_a_second_training_run_loads_every_program_and_trains_the_same(tmp_path,
 
   monkeypatch.setattr(traces.Program, "__init__", spy)
   cfg = ppo_lib.make_config("bor", num_envs=4, unroll_length=8, num_minibatches=2,
-                            episode_length=20, num_timesteps=4 * 8 * 2,
+                            episode_length=20, num_timesteps=4 * 8 * 2, num_evals=2,
+                            eval_episodes=4, eval_length=10,
                             **{"network.lstm_sizes": (16, 16),
                                "network.policy_hidden_sizes": (32,),
                                "network.value_hidden_sizes": (32, 32)})
   env = envs.make("point_mass_oracle", residual=cfg.residual)
   first = trainer.train(env, cfg)
-  assert sorted(loaded) == [("reset", False), ("rollout_step", False), ("update_step", False)]
-  assert len(_files(tmp_path)) == 3
+  names = ["evaluator", "reset", "rollout_step", "update_step"]
+  assert sorted(loaded) == [(n, False) for n in names]
+  assert len(_files(tmp_path)) == 4
   loaded.clear()
   second = trainer.train(env, cfg)
-  assert sorted(loaded) == [("reset", True), ("rollout_step", True), ("update_step", True)]
-  for a, b in zip(first.metrics, second.metrics):
-    assert a["loss/total"] == b["loss/total"] and a["env_steps"] == b["env_steps"]
+  assert sorted(loaded) == [(n, True) for n in names]
+  # Rows by step: an evaluation that finishes compiling late has its own row, so the order of
+  # the rows depends on timing.
+  losses = lambda r: {m["env_steps"]: m["loss/total"] for m in r.metrics if "loss/total" in m}
+  evals = lambda r: {m["eval/env_steps"]: {k: v for k, v in m.items()
+                                           if k.startswith("eval/") and not k.endswith("_s")}
+                     for m in r.metrics if "eval/env_steps" in m}
+  assert losses(first) == losses(second) and len(losses(first)) == 2
+  assert evals(first) == evals(second) and sorted(evals(first)) == [0, 64]
   jax.tree.map(np.testing.assert_array_equal, first.training_state.params,
                second.training_state.params)

@@ -117,9 +117,15 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
   # The evaluator compiles in the background while training runs; evaluations that fall due
   # before it is ready wait in `pending` (with the parameters of their step) and run as soon as
   # it is, so neither the first update nor the training throughput waits for it.
-  evaluator = (_BackgroundCompile(make_training_evaluator(env, ppo.networks, cfg),
-                                  (ts.params["policy"], ts.normalizer), eval_key)
-               if marks else None)
+  evaluator = None
+  if marks:
+    evaluate_fn = make_training_evaluator(env, ppo.networks, cfg)
+    eval_args = ((ts.params["policy"], ts.normalizer), eval_key)
+    if ppo.mesh is None:  # traced (or loaded from disk) on the compile's own thread
+      evaluator = _BackgroundCompile(lambda: traces.Program(
+          evaluate_fn, eval_args, "evaluator", traces.folder(), key), make=True)
+    else:
+      evaluator = _BackgroundCompile(evaluate_fn, *eval_args)
   pending = []
 
   def evaluate(policy_params, normalizer, env_steps: int) -> Dict[str, float]:
@@ -195,9 +201,11 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
 class _BackgroundCompile:
   """Compiles `fn(*example_args)` ahead of time on a daemon thread."""
 
-  def __init__(self, fn: Callable, *example_args):
-    """`fn` jitted with `example_args`, or a `traces.Program` (no arguments)."""
+  def __init__(self, fn: Callable, *example_args, make: bool = False):
+    """`fn` jitted with `example_args`, a `traces.Program` (no arguments), or with `make`, a
+    function of no arguments that makes the `traces.Program` (on the compile's thread)."""
     self.fn = fn
+    self._make = make
     self.compile_s = float("nan")
     self._result = None
     self._error = None
@@ -207,6 +215,8 @@ class _BackgroundCompile:
 
   def _run(self, *args):
     try:
+      if self._make:
+        self.fn = self.fn()
       if isinstance(self.fn, traces.Program):
         self._result = self.fn.compile()
       else:
