@@ -75,6 +75,22 @@ def test_without_a_folder_nothing_is_kept(tmp_path):
   np.testing.assert_array_equal(program.compile()(*_args())[0].x, step(*_args())[0].x)
 
 
+def test_the_folder_follows_the_compilation_cache_and_the_switch(monkeypatch, tmp_path):
+  before = (jax.config.jax_enable_compilation_cache, jax.config.jax_compilation_cache_dir)
+  try:
+    jax.config.update("jax_enable_compilation_cache", True)
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+    assert traces.folder() == str(tmp_path / "traces")
+    monkeypatch.setenv(traces.ENV_SWITCH, "0")
+    assert traces.folder() is None
+    monkeypatch.delenv(traces.ENV_SWITCH)
+    jax.config.update("jax_enable_compilation_cache", False)
+    assert traces.folder() is None
+  finally:
+    jax.config.update("jax_enable_compilation_cache", before[0])
+    jax.config.update("jax_compilation_cache_dir", before[1])
+
+
 def test_the_fingerprint_follows_config_and_robot():
   import robots  # pylint: disable=import-outside-toplevel
   key = traces.fingerprint({"num_envs": 4}, "robot")

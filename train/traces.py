@@ -11,7 +11,8 @@ The fingerprint (`fingerprint`) covers what the traced program depends on: the s
 project's packages, the versions of JAX, jaxlib, MuJoCo and MJX, the backend and device kind,
 JAX's precision flags, the run's config, the robot (its compiled MuJoCo model and its metadata),
 and the arguments' tree and shapes. Anything that cannot be exported, saved or loaded falls back
-to tracing as usual, logged once per program.
+to tracing as usual, logged once per program. `--compile-cache off` (no persistent cache) or
+`MJX_DCM_KEEP_TRACES=0` keeps none.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from jax import export
 log = logging.getLogger(__name__)
 
 PACKAGES = ("train", "wbc_jax", "mjx_dcm", "robots")
+ENV_SWITCH = "MJX_DCM_KEEP_TRACES"  # "0": keep no traced programs
 SUFFIX = ".jaxexport"
 # The fused QP kernel's Triton call has no compatibility guarantee across JAX versions; a kept
 # program is only loaded by the same versions (`fingerprint`), so it needs none.
@@ -184,7 +186,10 @@ def _prune(folder: str):
 
 
 def folder() -> Optional[str]:
-  """The programs' folder beside JAX's persistent compilation cache; None while it is off."""
+  """The programs' folder beside JAX's persistent compilation cache; None while that cache is off
+  or `$MJX_DCM_KEEP_TRACES` is 0 (every run then traces, as JAX alone does)."""
+  if os.environ.get(ENV_SWITCH, "1") == "0":
+    return None
   if not jax.config.jax_enable_compilation_cache or not jax.config.jax_compilation_cache_dir:
     return None
   return os.path.join(jax.config.jax_compilation_cache_dir, "traces")
