@@ -91,6 +91,18 @@ def test_the_folder_follows_the_compilation_cache_and_the_switch(monkeypatch, tm
     jax.config.update("jax_compilation_cache_dir", before[1])
 
 
+def test_a_robot_that_does_not_pickle_keeps_no_programs(monkeypatch, tmp_path, caplog):
+  monkeypatch.setattr(traces, "folder", lambda: str(tmp_path))
+
+  class Env(typing.NamedTuple):
+    robot: typing.Any
+
+  with caplog.at_level(logging.WARNING, logger="train.traces"):
+    assert traces.run_key({"num_envs": 4}, Env(lambda: None)) is None
+  assert "not kept" in caplog.text
+  assert traces.run_key({"num_envs": 4}, Env(None)) == traces.fingerprint({"num_envs": 4}, "")
+
+
 def test_the_fingerprint_follows_config_and_robot():
   import robots  # pylint: disable=import-outside-toplevel
   key = traces.fingerprint({"num_envs": 4}, "robot")

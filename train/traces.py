@@ -68,11 +68,27 @@ def _versions() -> str:
 
 
 def robot_digest(env) -> str:
-  """SHA-256 of the env's robot: its compiled MuJoCo model and its metadata ("" if none)."""
+  """SHA-256 of the env's robot: its compiled MuJoCo model and its metadata ("" if none).
+
+  Raises:
+    pickle.PicklingError, TypeError, ...: the robot does not pickle (`run_key` then keeps none).
+  """
   robot = getattr(getattr(env, "unwrapped", env), "robot", None)
   if robot is None:
     return ""
   return hashlib.sha256(pickle.dumps(robot)).hexdigest()
+
+
+def run_key(config: Any, env) -> Optional[str]:
+  """`fingerprint` of a run with `config` (a dict) on `env`; None (keep no programs) while
+  `folder` is None or the robot cannot be fingerprinted (logged)."""
+  if folder() is None:
+    return None
+  try:
+    return fingerprint(config, robot_digest(env))
+  except Exception as e:  # pylint: disable=broad-except  (trace as usual)
+    log.warning("traced programs are not kept for this robot (%s)", type(e).__name__)
+    return None
 
 
 def fingerprint(*parts: Any) -> str:

@@ -99,8 +99,7 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
   # (XLA compiles off the GIL); on one device from the reset's shapes, before it has run.
   if ppo.mesh is None:
     # With the persistent compilation cache on, the traced programs are kept beside it.
-    key = (traces.fingerprint(ppo_lib.config_to_dict(cfg), traces.robot_digest(env))
-           if traces.folder() is not None else None)
+    key = traces.run_key(ppo_lib.config_to_dict(cfg), env)
     reset = traces.Program(jax.jit(ppo.reset), (reset_key,), "reset", traces.folder(), key)
     compiles = start_compiles(ppo, ts, reset.out_shape, key)
     rs = ppo.place(reset.compile()(reset_key))
