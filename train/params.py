@@ -31,8 +31,8 @@ BIPED = {
 # many gradient steps per sample; a few envs (a CPU, or a small GPU run) keep that ratio with 16
 # epochs of 4 minibatches of 32-step sequences (64 Adam steps per rollout), which reached 85%
 # success after 3M steps at 512 envs. From 2048 envs on, 16-step sequences in 16 minibatches
-# of 8 epochs reach 80% in less training time (109 s at 8192 envs on one H200, against about
-# 150 s for the small preset at 512 envs).
+# of 8 epochs reached 80% in less training time: 109 s at 8192 envs on one H200, where the small
+# preset at 512 envs reached 85% after 149 s on one H100 (with the controller of 2026-12-13).
 SMALL_BATCH = {"unroll_length": 32, "num_minibatches": 4, "num_updates_per_batch": 16,
                "learning_rate": 5e-4}
 LARGE_BATCH = {"unroll_length": 16, "num_minibatches": 16, "num_updates_per_batch": 8,
