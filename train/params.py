@@ -26,8 +26,8 @@ BIPED = {
     "eval_episodes": 128,
 }
 
-# Per batch: the rollout, minibatches and epochs that a batch of B envs trains best with
-# (docs/results.md, "BOR at 8192 envs" and "Training: large batch"). The paper trains one env with
+# Per batch: the rollout, minibatches and epochs measured for a batch of B envs (docs/results.md,
+# "BOR at 8192 envs on one H200" and "BOR, IL and ResRL to 3 M steps"). The paper trains one env with
 # many gradient steps per sample; a few envs (a CPU, or a small GPU run) keep that ratio with 16
 # epochs of 4 minibatches of 32-step sequences (64 Adam steps per rollout), which reached 85%
 # success after 3M steps at 512 envs. From 2048 envs on, 16-step sequences in 16 minibatches
