@@ -2,6 +2,7 @@
 damaged file give a fresh trace, never a wrong program."""
 
 import logging
+import pickle
 import typing
 
 import jax
@@ -66,6 +67,12 @@ def test_a_damaged_file_is_traced_again_with_a_warning(tmp_path, caplog):
   with caplog.at_level(logging.WARNING, logger="train.traces"):
     program = traces.Program(step, args, "step", str(tmp_path), "key")
   assert not program.loaded and "traced as usual" in caplog.text
+  np.testing.assert_array_equal(program.compile()(*args)[0].x, step(*args)[0].x)
+  # A file that unpickles but holds no program: the same.
+  (path,) = _files(tmp_path)
+  path.write_bytes(pickle.dumps({"exported": b"not a program", "out_tree": None}))
+  program = traces.Program(step, args, "step", str(tmp_path), "key")
+  assert not program.loaded
   np.testing.assert_array_equal(program.compile()(*args)[0].x, step(*args)[0].x)
 
 

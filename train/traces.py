@@ -113,7 +113,6 @@ class Program:
   """The program of jitted `fn` for arguments shaped as `args`, to compile.
 
   Attributes:
-    out_shape: the outputs' tree of `jax.ShapeDtypeStruct`.
     loaded: True if the program came from `folder` (no tracing ran).
   """
 
@@ -121,6 +120,7 @@ class Program:
                folder: Optional[str], key: Optional[str]):
     self._fn, self._args, self.name = fn, tuple(args), name
     self._exported = None
+    self._out_shape = None
     self.loaded = False
     self._in_tree = jax.tree.structure(self._args)
     if folder is not None and key is not None:
@@ -130,11 +130,17 @@ class Program:
         log.warning("%s: traced as usual, not kept on disk (%s: %s)", name, type(e).__name__,
                     str(e).splitlines()[0] if str(e) else "")
         self._exported = None
-    if self._exported is None:
-      self.out_shape = jax.eval_shape(fn, *self._args)
-    else:
-      self.out_shape = jax.tree.unflatten(self._out_tree, [
-          jax.ShapeDtypeStruct(a.shape, a.dtype) for a in self._exported.out_avals])
+
+  @property
+  def out_shape(self):
+    """The outputs' tree of `jax.ShapeDtypeStruct` (from the kept program, else traced once)."""
+    if self._out_shape is None:
+      if self._exported is not None:
+        self._out_shape = jax.tree.unflatten(self._out_tree, [
+            jax.ShapeDtypeStruct(a.shape, a.dtype) for a in self._exported.out_avals])
+      else:
+        self._out_shape = jax.eval_shape(self._fn, *self._args)
+    return self._out_shape
 
   def _load_or_export(self, folder: str, key: str):
     digest = hashlib.sha256((key + _signature(self._args)).encode()).hexdigest()[:32]
@@ -142,9 +148,10 @@ class Program:
     if os.path.exists(path):
       with open(path, "rb") as f:
         blob = pickle.load(f)
+      exported = export.deserialize(blob["exported"])
       os.utime(path)  # most recently used
       self.loaded = True
-      return export.deserialize(blob["exported"]), blob["out_tree"]
+      return exported, blob["out_tree"]
     in_tree, fn = self._in_tree, self._fn
     out_tree = []
 
@@ -183,6 +190,7 @@ class Program:
         log.warning("%s: the kept program did not compile, traced as usual (%s)", self.name,
                     type(e).__name__)
         self._exported = None
+        self.loaded = False
     if self._exported is None:
       return self._fn.lower(*self._args).compile()
     out_tree = self._out_tree

@@ -104,6 +104,7 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
     compiles = start_compiles(ppo, ts, reset.out_shape, key)
     rs = ppo.place(reset.compile()(reset_key))
   else:
+    key = None  # data-parallel programs are traced every run
     rs = ppo.reset(reset_key)
     compiles = start_compiles(ppo, ts, rs)
   tracker = EpisodeTracker()
@@ -120,11 +121,9 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
   if marks:
     evaluate_fn = make_training_evaluator(env, ppo.networks, cfg)
     eval_args = ((ts.params["policy"], ts.normalizer), eval_key)
-    if ppo.mesh is None:  # traced (or loaded from disk) on the compile's own thread
-      evaluator = _BackgroundCompile(lambda: traces.Program(
-          evaluate_fn, eval_args, "evaluator", traces.folder(), key), make=True)
-    else:
-      evaluator = _BackgroundCompile(evaluate_fn, *eval_args)
+    # Traced (or loaded from disk) on the compile's own thread.
+    evaluator = _BackgroundCompile(lambda: traces.Program(
+        evaluate_fn, eval_args, "evaluator", traces.folder(), key).compile())
   pending = []
 
   def evaluate(policy_params, normalizer, env_steps: int) -> Dict[str, float]:
@@ -198,28 +197,19 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
 
 
 class _BackgroundCompile:
-  """Compiles `fn(*example_args)` ahead of time on a daemon thread."""
+  """Runs `compile_fn()` (a compile, returning the compiled program) on a daemon thread."""
 
-  def __init__(self, fn: Callable, *example_args, make: bool = False):
-    """`fn` jitted with `example_args`, a `traces.Program` (no arguments), or with `make`, a
-    function of no arguments that makes the `traces.Program` (on the compile's thread)."""
-    self.fn = fn
-    self._make = make
+  def __init__(self, compile_fn: Callable[[], Callable]):
     self.compile_s = float("nan")
     self._result = None
     self._error = None
-    self._thread = threading.Thread(target=self._run, args=example_args, daemon=True)
+    self._thread = threading.Thread(target=self._run, args=(compile_fn,), daemon=True)
     self._t0 = time.perf_counter()
     self._thread.start()
 
-  def _run(self, *args):
+  def _run(self, compile_fn):
     try:
-      if self._make:
-        self.fn = self.fn()
-      if isinstance(self.fn, traces.Program):
-        self._result = self.fn.compile()
-      else:
-        self._result = self.fn.lower(*args).compile()
+      self._result = compile_fn()
     except Exception as e:  # pylint: disable=broad-except  (re-raised by `compiled`)
       self._error = e
     self.compile_s = time.perf_counter() - self._t0
@@ -242,11 +232,12 @@ def start_compiles(ppo: ppo_lib.PPO, ts: ppo_lib.TrainingState, rs: ppo_lib.Roll
   kept on disk (`train.traces`) and a later run with the same key does not trace them again."""
   folder = traces.folder() if trace_key is not None else None
   rollout = traces.Program(ppo.rollout_step, (ts, rs), "rollout_step", folder, trace_key)
-  rollout_compile = _BackgroundCompile(rollout)  # XLA compiles off the GIL: the update's trace
-  rollout_shape = rollout.out_shape              # runs meanwhile
+  # XLA compiles off the GIL: the update's trace runs meanwhile.
+  rollout_compile = _BackgroundCompile(rollout.compile)
+  rollout_shape = rollout.out_shape
   update = traces.Program(ppo.update_step, (ts, rollout_shape[0], rollout_shape[2]),
                           "update_step", folder, trace_key)
-  return rollout_compile, _BackgroundCompile(update)
+  return rollout_compile, _BackgroundCompile(update.compile)
 
 
 def compile_steps(ppo: ppo_lib.PPO, ts: ppo_lib.TrainingState, rs: ppo_lib.RolloutState):
