@@ -67,16 +67,16 @@ def test_onnx_step_matches_flax_over_a_200_step_rollout(lstm_export):
   d, path = lstm_export
   flax = export_lib.load_exported(d)
   scale = np.asarray(flax.config["action_scale"], np.float32)
-  session = onnxruntime.InferenceSession(path, providers=["CPUExecutionProvider"])
-  assert [i.name for i in session.get_inputs()] == ["obs", "h_in", "c_in"]
-  assert [o.name for o in session.get_outputs()] == ["action", "h_out", "c_out"]
+  runtime = onnxruntime.InferenceSession(path, providers=["CPUExecutionProvider"])
+  assert [i.name for i in runtime.get_inputs()] == ["obs", "h_in", "c_in"]
+  assert [o.name for o in runtime.get_outputs()] == ["action", "h_out", "c_out"]
   batch, layers, width = 3, 2, 8
   carry = flax.init_carry((batch,))
   h = np.zeros((layers, batch, width), np.float32)
   c = np.zeros_like(h)
   for obs in _observations(200, batch, 5):
     carry, mean = flax.policy_fn(carry, jnp.asarray(obs))
-    action, h, c = session.run(None, {"obs": obs, "h_in": h, "c_in": c})
+    action, h, c = runtime.run(None, {"obs": obs, "h_in": h, "c_in": c})
     assert action.shape == (batch, 4)
     # In units of the torque limits (the network's output).
     np.testing.assert_allclose(action / scale, np.asarray(mean) / scale, rtol=0, atol=1e-5)
@@ -128,13 +128,13 @@ def test_load_onnx_is_an_exported_policy(lstm_export):
 def test_mlp_actor_has_no_carry(tmp_path):
   d = _export(tmp_path / "mlp", 5, [10.0, 20.0], policy="mlp", lstm_sizes=())
   path = _to_onnx(d, tmp_path / "mlp.onnx")
-  session = onnxruntime.InferenceSession(path, providers=["CPUExecutionProvider"])
-  assert [i.name for i in session.get_inputs()] == ["obs"]
-  assert [o.name for o in session.get_outputs()] == ["action"]
+  runtime = onnxruntime.InferenceSession(path, providers=["CPUExecutionProvider"])
+  assert [i.name for i in runtime.get_inputs()] == ["obs"]
+  assert [o.name for o in runtime.get_outputs()] == ["action"]
   flax = export_lib.load_exported(d)
   obs = _observations(1, 4, 5)[0]
   _, mean = flax.policy_fn((), obs)
-  (action,) = session.run(None, {"obs": obs})
+  (action,) = runtime.run(None, {"obs": obs})
   np.testing.assert_allclose(action, np.asarray(mean), rtol=1e-5, atol=1e-4)
   assert export_lib.load_onnx(path).init_carry() == ()
 
