@@ -4,8 +4,8 @@
 # share of the step (docs/results.md, "BOR at 8192 envs on one H200"). Each configuration is one
 # train.run; the env's rollout program is the same for all of them and loads from the persistent
 # compilation cache after the first.
-#   OUT=/tmp/out [RUNS="E8 E4 E4_lr2.5e-4 E4_cap-1.5"] [STEPS=6000000] [TIMEOUT=200] \
-#     bash benchmarks/large_batch_gpu.sh
+#   OUT=/tmp/out [RUNS="E8 E4 E4_lr2.5e-4 E4_cap-1.5 E8_adaptive P4_8 P2_6"] \
+#     [STEPS=6000000] [TIMEOUT=200] bash benchmarks/large_batch_gpu.sh
 set -u
 OUT=${OUT:-/tmp/large_batch}
 RUNS=${RUNS:-"E8 E4 E4_lr2.5e-4 E4_cap-1.5"}
@@ -13,6 +13,7 @@ STEPS=${STEPS:-6000000}
 TIMEOUT=${TIMEOUT:-200}
 mkdir -p "$OUT"
 base="num_envs=8192,unroll_length=16,num_minibatches=16,checkpoint_every=1000"
+phased="learning_rate_schedule=adaptive,learning_rate=1e-5,min_learning_rate=1e-7,sup_learning_rate=5e-4"
 preset() {
   case "$1" in
     E8) echo "$base,num_updates_per_batch=8" ;;
@@ -20,6 +21,10 @@ preset() {
     E4_lr2.5e-4) echo "$base,num_updates_per_batch=4,learning_rate=2.5e-4" ;;
     E4_cap-1.5) echo "$base,num_updates_per_batch=4,network.max_log_std=-1.5" ;;
     E8_adaptive) echo "$base,num_updates_per_batch=8,learning_rate_schedule=adaptive" ;;
+    # The phased update: PPO epochs at rsl_rl's adaptive step size (desired KL 0.01, from 1e-5,
+    # floor 1e-7), then supervised epochs at 5e-4.
+    P4_8) echo "$base,supervision=phased,num_updates_per_batch=4,sup_updates_per_batch=8,$phased" ;;
+    P2_6) echo "$base,supervision=phased,num_updates_per_batch=2,sup_updates_per_batch=6,$phased" ;;
     *) echo "large_batch_gpu.sh: unknown run $1" >&2; return 1 ;;
   esac
 }

@@ -10,9 +10,12 @@ import argparse
 import json
 import os
 
+# The PPO steps' statistics (every step of the joint loss; the PPO phase of the phased update),
+# then the supervised phase's KL (phased update only), the std, the supervised error on each
+# update's first epoch and the update's split.
 COLUMNS = ("update", "env_steps", "policy/clip_fraction", "policy/kl",
-           "optimizer/learning_rate", "policy/std", "policy/sup_error", "time/rollout_s",
-           "time/update_s")
+           "optimizer/learning_rate", "sup/kl", "policy/std", "policy/sup_error_first_epoch",
+           "time/rollout_s", "time/update_s")
 
 
 def rows(path: str):
@@ -41,7 +44,7 @@ def main(argv=None):
       print("no metrics here")
       continue
     ups = rows(path)
-    print(" ".join(c.split("/")[-1] for c in COLUMNS))
+    print(" ".join(c.replace("policy/", "").replace("time/", "") for c in COLUMNS))
     picked = ups[::args.every] + ([ups[-1]] if ups and (len(ups) - 1) % args.every else [])
     for r in picked:
       print(" ".join("-" if r.get(c) is None else

@@ -6,14 +6,16 @@
 Each configuration trains BOR from the same seed for `--updates` updates (in process, through
 `train.train`, at this backend's `train.params` defaults plus the configuration's overrides) and
 the table gives, over the first and the last third of the updates: the fraction of samples whose
-PPO ratio left [1 - eps, 1 + eps] (clip fraction), the k3 KL to the behaviour policy, the clipped
-surrogate |L_clip| beside the weighted supervised loss w_sup L_sup (eq. 9), the policy's std and
-the supervised error |mu - (tau* - tau_b)| (N·m). PPO's usual range is a clip fraction of
-0.1-0.3 and a KL of 0.01-0.05 per update.
+PPO ratio left [1 - eps, 1 + eps] (clip fraction) and the k3 KL to the behaviour policy, in the
+steps that descend PPO's surrogate (every step of the joint loss; the PPO phase of
+`supervision=phased`); the clipped surrogate |L_clip| beside the weighted supervised loss
+w_sup L_sup (eq. 9); the KL that the supervised phase reaches; the policy's std; and the
+supervised error |mu - (tau* - tau_b)| (N·m) on each update's first epoch, where every minibatch
+is new to the update. PPO's usual range is a clip fraction of 0.1-0.3 and a KL of 0.01-0.05.
 
-Without `--config`, the configurations are the defaults, rsl_rl's adaptive step size
-(`learning_rate_schedule=adaptive`, desired KL 0.01), and the defaults with 4 epochs instead
-of 16 (`num_updates_per_batch=4`).
+Without `--config`, the configurations are the joint loss of eq. 9, the phased update
+(`supervision=phased`: PPO epochs on w_rl L_rl, then supervised epochs on w_sup L_sup), and the
+phased update with rsl_rl's adaptive step size in its PPO phase (desired KL 0.01).
 """
 
 from __future__ import annotations
@@ -29,10 +31,10 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-DEFAULT_CONFIGS = ["default:", "adaptive:learning_rate_schedule=adaptive",
-                   "4 epochs:num_updates_per_batch=4"]
+DEFAULT_CONFIGS = ["joint:supervision=joint", "phased:supervision=phased",
+                   "phased adaptive:supervision=phased,learning_rate_schedule=adaptive"]
 KEYS = ("policy/clip_fraction", "policy/kl", "loss/policy", "loss/sup", "policy/std",
-        "policy/sup_error")
+        "policy/sup_error_first_epoch", "sup/kl")
 
 
 def parse_config(text: str):
@@ -54,7 +56,8 @@ def summarize(rows: List[Dict[str, Any]], w_sup: float) -> Dict[str, Any]:
   out = {}
   for part, sel in (("first", updates[:third]), ("last", updates[-third:])):
     for k in KEYS:
-      out[f"{part} {k}"] = float(np.mean([r[k] for r in sel if k in r])) if sel else float("nan")
+      vals = [r[k] for r in sel if k in r]
+      out[f"{part} {k}"] = float(np.mean(vals)) if vals else float("nan")
     out[f"{part} sup_w"] = w_sup * out[f"{part} loss/sup"]
   out["updates"] = len(updates)
   out["steps_per_s"] = float(np.median([r["steps_per_second"] for r in updates[1:]] or [np.nan]))
@@ -95,25 +98,27 @@ def main(argv=None):
                         progress_bar=False)
       wall = time.perf_counter() - t0
     s = summarize(out.metrics, out.config.w_sup)
-    s.update(name=name, wall_s=wall, epochs=out.config.num_updates_per_batch,
+    s.update(name=name, wall_s=wall, phases=" + ".join(
+        f"{n} {p}" for p, n in out.config.phases),
              minibatches=out.config.num_minibatches, lr=out.config.learning_rate,
              schedule=out.config.learning_rate_schedule)
     results.append(s)
     print(f"{name}: {s['updates']} updates in {wall:.0f} s", flush=True)
 
-  header = ("| configuration | epochs x minibatches, lr | clip fraction (first → last third) | "
-            "KL | abs L_clip | w_sup L_sup | std (N·m) | supervised error (N·m) |")
+  header = ("| configuration | epochs, minibatches, lr | PPO clip fraction (first → last third) | "
+            "PPO KL | abs L_clip | w_sup L_sup | KL of the supervised phase | std (N·m) | "
+            "supervised error on fresh experience (N·m) |")
   lines = [f"{args.robot}, {args.method}, {args.num_envs} envs, {results[0]['updates']} updates, "
            f"seed {args.seed}, {jax.devices()[0].device_kind}", "", header,
-           "|" + "---|" * 8]
+           "|" + "---|" * 9]
   f = lambda s, k, fmt: f"{s['first ' + k]:{fmt}} → {s['last ' + k]:{fmt}}"
   for s in results:
     lines.append(
-        f"| {s['name']} | {s['epochs']} x {s['minibatches']}, {s['lr']:g} ({s['schedule']}) | "
+        f"| {s['name']} | {s['phases']}, {s['minibatches']}, {s['lr']:g} ({s['schedule']}) | "
         f"{f(s, 'policy/clip_fraction', '.2f')} | {f(s, 'policy/kl', '.3g')} | "
         f"{abs(s['first loss/policy']):.3g} → {abs(s['last loss/policy']):.3g} | "
-        f"{f(s, 'sup_w', '.3g')} | {f(s, 'policy/std', '.2f')} | "
-        f"{f(s, 'policy/sup_error', '.2f')} |")
+        f"{f(s, 'sup_w', '.3g')} | {f(s, 'sup/kl', '.3g')} | {f(s, 'policy/std', '.2f')} | "
+        f"{f(s, 'policy/sup_error_first_epoch', '.2f')} |")
   table = "\n".join(lines)
   print(table)
   if args.out:

@@ -173,10 +173,12 @@ def test_minibatches_shuffle_envs_not_time():
 
 
 @pytest.mark.slow
-def test_first_gradient_step_sees_ratio_one():
+@pytest.mark.parametrize("supervision", ["joint", "phased"])
+def test_first_gradient_step_sees_ratio_one(supervision):
   """End to end: with one epoch of one minibatch the loss replays the exact behaviour policy
-  (same params, same normalizer, same carries), so the PPO ratio is 1 everywhere."""
-  ppo, cfg = _tiny_ppo(num_minibatches=1, num_updates_per_batch=1)
+  (same params, same normalizer, same carries), so the PPO ratio is 1 everywhere; in the phased
+  update the PPO phase comes first, and the supervised phase after it moves the policy."""
+  ppo, cfg = _tiny_ppo(num_minibatches=1, num_updates_per_batch=1, supervision=supervision)
   ts = ppo.init(jax.random.PRNGKey(0))
   ts = ts.replace(params={**ts.params,
                           "policy": jax.tree.map(lambda x: 3.0 * x, ts.params["policy"])})
@@ -185,4 +187,6 @@ def test_first_gradient_step_sees_ratio_one():
     ts, rs, metrics = ppo.training_step(ts, rs)
     assert abs(float(metrics["policy/approx_kl"])) < 1e-5
     assert float(metrics["policy/clip_fraction"]) == 0.0
+    if supervision == "phased":  # its one step starts where the PPO step left the policy
+      assert float(metrics["sup/kl"]) > 0.0
   assert float(ts.normalizer["state"].count) == 3 * cfg.num_envs * cfg.unroll_length

@@ -189,6 +189,49 @@ def test_adaptive_learning_rate_holds_the_kl_near_its_target():
   assert max(lrs) < 3e-2 and min(lrs) >= ppo_lib.LR_MIN
 
 
+@pytest.mark.slow
+def test_phased_update_keeps_ppo_in_its_trust_region_and_the_supervised_fit():
+  """With a small std the joint loss of eq. 9 moves the mean by several stds per update, so PPO's
+  ratio leaves its clip range; the phased update (PPO epochs, then supervised epochs) keeps the
+  PPO steps' clip fraction and KL in PPO's range and still fits the oracle's residual."""
+  env = envs.make("point_mass_oracle", residual=True)
+  common = dict(num_envs=16, unroll_length=8, num_minibatches=2, num_updates_per_batch=4,
+                episode_length=50, num_timesteps=16 * 8 * 25, learning_rate=1e-3, seed=0,
+                **{"network.init_log_std": -4.0, "network.max_log_std": -4.0}, **TINY)
+  out = {}
+  for supervision in ("joint", "phased"):
+    cfg = ppo_lib.make_config("bor", supervision=supervision, **common)
+    result = trainer.train(env, cfg)
+    rows = result.metrics[5:]
+    out[supervision] = {k: float(np.mean([r[k] for r in rows]))
+                        for k in ("policy/kl", "policy/clip_fraction")}
+    out[supervision]["error"] = _oracle_error(result, env)
+    if supervision == "phased":
+      out[supervision]["sup/kl"] = float(np.mean([r["sup/kl"] for r in rows]))
+      assert set(result.training_state.opt_state) == {"rl", "sup"}
+  print(out)
+  # Measured (seed 0): joint clip fraction 0.57, KL 0.70, error 0.24 N; phased 0.26, 0.026 and
+  # 0.28 N, with the supervised phase's own KL at 0.75.
+  assert out["phased"]["policy/clip_fraction"] < 0.6 * out["joint"]["policy/clip_fraction"]
+  assert out["phased"]["policy/kl"] < 0.1 * out["joint"]["policy/kl"]
+  assert out["phased"]["sup/kl"] > 10 * out["phased"]["policy/kl"]  # the fit moves on its own
+  assert out["phased"]["error"] < 1.5 * out["joint"]["error"]
+  assert out["phased"]["error"] < 0.5  # untrained: 0.61 N
+
+
+def test_phases_follow_the_weights_and_unknown_supervision_is_a_config_error():
+  assert ppo_lib.make_config("bor").phases == (("joint", 4),)
+  bor = ppo_lib.make_config("bor", supervision="phased", num_updates_per_batch=3,
+                            sup_updates_per_batch=5)
+  assert bor.phases == (("rl", 3), ("sup", 5))
+  assert ppo_lib.make_config("il", supervision="phased").phases == (("sup", 4),)
+  assert ppo_lib.make_config("resrl", supervision="phased").phases == (("rl", 4),)
+  with pytest.raises(config_lib.ConfigError, match="supervision must be one of"):
+    ppo_lib.make_config("bor", supervision="alternating")
+  with pytest.raises(config_lib.ConfigError, match="sup_updates_per_batch must be an integer"):
+    ppo_lib.make_config("bor", sup_updates_per_batch=-1)
+
+
 def test_unknown_learning_rate_schedule_is_a_config_error():
   with pytest.raises(config_lib.ConfigError, match="learning_rate_schedule must be one of"):
     ppo_lib.make_config("bor", learning_rate_schedule="cosine")

@@ -189,22 +189,30 @@ def with_targets(params: Dict[str, Any], normalizer, rollout: Rollout, networks,
                                                                    advantage=advantages))
 
 
+PHASES = ("joint", "rl", "sup")
+
+
 def compute_loss(params: Dict[str, Any], normalizer: Dict[str, networks_lib.RunningStatistics],
-                 rollout: Rollout, networks: networks_lib.PPONetworks, cfg) -> Tuple[jax.Array,
-                                                                                    Dict[str, Any]]:
-  """L_total (eq. 9) of one minibatch of sequences.
+                 rollout: Rollout, networks: networks_lib.PPONetworks, cfg,
+                 phase: str = "joint") -> Tuple[jax.Array, Dict[str, Any]]:
+  """The loss of one minibatch of sequences: L_total (eq. 9), or one of its two terms.
 
   Args:
     params: {"policy": ..., "value": ...}.
     normalizer: {"state": stats, "privileged_state": stats}.
     rollout: `Rollout` with [T, B_mb] transitions.
     networks: the actor/critic.
-    cfg: a `PPOConfig` (reads w_rl, w_sup, discounting, gae_lambda, clipping_epsilon,
-      entropy_cost, value_cost, reward_scaling, normalize_advantage).
+    cfg: a `PPOConfig` (reads w_rl, w_sup, clipping_epsilon, entropy_cost, value_cost,
+      normalize_advantage).
+    phase: "joint": w_rl L_rl + w_sup L_sup (eq. 9); "rl": w_rl L_rl, PPO's clipped surrogate,
+      value loss and entropy bonus; "sup": w_sup L_sup (eq. 8), the actor alone.
 
   Returns:
-    (loss, metrics) with the separate terms in metrics.
+    (loss, metrics) with the separate terms in metrics. The policy's KL to the behaviour policy,
+    its clip fraction, std and supervised error are logged in every phase.
   """
+  if phase not in PHASES:
+    raise ValueError(f"phase must be one of {PHASES}, got {phase!r}")
   data = rollout.transitions
   clip = networks.config.obs_clip
   obs = networks_lib.normalize(normalizer["state"], data.obs["state"], clip)
@@ -212,25 +220,8 @@ def compute_loss(params: Dict[str, Any], normalizer: Dict[str, networks_lib.Runn
   mean, log_std = replay_policy(networks, params["policy"], obs, data.episode_start,
                                 rollout.initial_carry)
   log_prob = networks_lib.gaussian_log_prob(data.action, mean, log_std)
-
-  if data.advantage is None:
-    raise ValueError("compute_loss needs the value targets and advantages of `with_targets`")
-  values = _values(params["value"], normalizer, rollout, networks)[0]
-  vs, advantages = data.value_target, data.advantage  # fixed once per update
-  if cfg.normalize_advantage:
-    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-
-  l_clip = clipped_surrogate_loss(log_prob, data.behavior_log_prob, advantages,
-                                  cfg.clipping_epsilon)
-  l_value = value_loss(values, vs)
-  h = entropy(log_std)
-  l_rl = l_clip + cfg.value_cost * l_value - cfg.entropy_cost * h
-  l_sup = supervised_loss(mean, log_std, data.sup_target)
-  loss = total_loss(l_rl, l_sup, cfg.w_rl, cfg.w_sup)
   rho = jnp.exp(log_prob - data.behavior_log_prob)
   metrics = {
-      "loss/total": loss, "loss/rl": l_rl, "loss/policy": l_clip, "loss/value": l_value,
-      "loss/entropy": h, "loss/sup": l_sup,
       "policy/approx_kl": jnp.mean(data.behavior_log_prob - log_prob),
       # Schulman's k3 estimate of KL(behaviour || current): >= 0 and of low variance.
       "policy/kl": _k3_kl(jax.lax.stop_gradient(log_prob - data.behavior_log_prob)),
@@ -238,6 +229,27 @@ def compute_loss(params: Dict[str, Any], normalizer: Dict[str, networks_lib.Runn
       "policy/std": jnp.mean(jnp.exp(log_std)),
       "policy/sup_error": jnp.mean(jnp.abs(mean - data.sup_target)),
   }
+  loss = jnp.zeros(())
+  if phase in ("joint", "rl"):
+    if data.advantage is None:
+      raise ValueError("compute_loss needs the value targets and advantages of `with_targets`")
+    values = _values(params["value"], normalizer, rollout, networks)[0]
+    vs, advantages = data.value_target, data.advantage  # fixed once per update
+    if cfg.normalize_advantage:
+      advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    l_clip = clipped_surrogate_loss(log_prob, data.behavior_log_prob, advantages,
+                                    cfg.clipping_epsilon)
+    l_value = value_loss(values, vs)
+    h = entropy(log_std)
+    l_rl = l_clip + cfg.value_cost * l_value - cfg.entropy_cost * h
+    loss = loss + cfg.w_rl * l_rl
+    metrics.update({"loss/rl": l_rl, "loss/policy": l_clip, "loss/value": l_value,
+                    "loss/entropy": h})
+  if phase in ("joint", "sup"):
+    l_sup = supervised_loss(mean, log_std, data.sup_target)
+    loss = loss + cfg.w_sup * l_sup
+    metrics["loss/sup"] = l_sup
+  metrics["loss/total"] = loss
   return loss, metrics
 
 

@@ -7,7 +7,8 @@ One update:
      epochs, as in rsl_rl), then `num_updates_per_batch` epochs (`lax.scan`), each shuffling the
      B sequences over envs (never across time) into `num_minibatches` minibatches (`lax.scan`),
      each a gradient step on L_total = w_rl L_rl + w_sup L_sup (eq. 9) with truncated BPTT over
-     the T steps.
+     the T steps. With `supervision="phased"` the epochs come in two phases: PPO on w_rl L_rl,
+     then the supervised loss w_sup L_sup, each with its own Adam state (`PPOConfig`).
   3. Merge the rollout's observations into the running normalizer.
 
 With `make_ppo(..., devices=[...])` the same update runs data-parallel over several devices and
@@ -20,6 +21,7 @@ w_sup = 10, `resrl` residual with w_sup = 0 (the env keeps its R_tau reward), `i
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any, Callable, Dict, Mapping, NamedTuple, Optional, Sequence
 
@@ -54,11 +56,28 @@ class PPOConfig:
       cached first state.
     unroll_length: T, rollout / BPTT sequence length.
     num_minibatches: minibatches per epoch; must divide num_envs.
-    num_updates_per_batch: epochs over each rollout.
-    learning_rate: Adam step size (the initial one with the adaptive schedule).
+    num_updates_per_batch: epochs over each rollout (with `supervision="phased"`, the epochs of
+      the PPO phase).
+    supervision: how eq. 9's two terms are optimized. "joint": every gradient step descends
+      w_rl L_rl + w_sup L_sup. "phased": each update first runs `num_updates_per_batch` epochs
+      of PPO on w_rl L_rl alone, then `sup_updates_per_batch` epochs of the supervised loss
+      w_sup L_sup on the same rollout, each phase with its own Adam state (the split of
+      Phasic Policy Gradient, Cobbe et al. 2021). PPO's ratio then measures only the PPO
+      phase's own steps: in the joint loss the supervised fit moves the mean by about a std
+      per update, so the ratio leaves the clip range for almost every sample and the surrogate
+      stops acting (docs/results.md, "How much the RL term of eq. 9 acts").
+    sup_updates_per_batch: epochs of the supervised phase (0: `num_updates_per_batch`); read
+      only with `supervision="phased"`.
+    learning_rate: Adam step size (the initial one with the adaptive schedule); with
+      `supervision="phased"`, the PPO phase's.
+    sup_learning_rate: the supervised phase's fixed Adam step size (0: `learning_rate`); read
+      only with `supervision="phased"`.
     learning_rate_schedule: "fixed", or "adaptive" (rsl_rl's): before every gradient step the
       step size is divided by 1.5 when the minibatch's KL to the behaviour policy exceeds
-      2 x `desired_kl` and multiplied by 1.5 when it is under half of it, within [1e-5, 1e-2].
+      2 x `desired_kl` and multiplied by 1.5 when it is under half of it, within
+      [`min_learning_rate`, 1e-2]. With `supervision="phased"` it sets the PPO phase's step
+      size; the supervised phase keeps `sup_learning_rate`.
+    min_learning_rate: the adaptive schedule's floor (rsl_rl's 1e-5).
     desired_kl: the KL that the adaptive schedule aims at (k3 estimate, mean over the
       minibatch's steps).
     max_grad_norm: gradient-norm clip, applied to the actor's and the critic's gradients apart.
@@ -97,8 +116,12 @@ class PPOConfig:
   unroll_length: int = 32
   num_minibatches: int = 4
   num_updates_per_batch: int = 4
+  supervision: str = "joint"
+  sup_updates_per_batch: int = 0
   learning_rate: float = 3e-4
   learning_rate_schedule: str = "fixed"
+  sup_learning_rate: float = 0.0
+  min_learning_rate: float = 1e-5
   desired_kl: float = 0.01
   max_grad_norm: float = 1.0
   entropy_cost: float = 1e-3
@@ -125,19 +148,22 @@ class PPOConfig:
       value = getattr(self, name)
       if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ValueError(f"PPOConfig.{name} must be an integer >= 1, got {value!r}")
-    for name in ("num_evals", "eval_length", "keep_checkpoints"):
+    for name in ("num_evals", "eval_length", "keep_checkpoints", "sup_updates_per_batch"):
       value = getattr(self, name)
       if isinstance(value, bool) or not isinstance(value, int) or value < 0:
         raise ValueError(f"PPOConfig.{name} must be an integer >= 0, got {value!r}")
+    if self.supervision not in SUPERVISION:
+      raise ValueError(f"PPOConfig.supervision must be one of {SUPERVISION}, got "
+                       f"{self.supervision!r}")
     if self.learning_rate_schedule not in LR_SCHEDULES:
       raise ValueError(f"PPOConfig.learning_rate_schedule must be one of {LR_SCHEDULES}, got "
                        f"{self.learning_rate_schedule!r}")
     for name in ("learning_rate", "max_grad_norm", "reward_scaling", "clipping_epsilon",
-                 "desired_kl"):
+                 "desired_kl", "min_learning_rate"):
       if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
         raise ValueError(f"PPOConfig.{name} must be a finite number > 0, got "
                          f"{getattr(self, name)!r}")
-    for name in ("w_rl", "w_sup", "entropy_cost", "value_cost"):
+    for name in ("w_rl", "w_sup", "entropy_cost", "value_cost", "sup_learning_rate"):
       if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
         raise ValueError(f"PPOConfig.{name} must be a finite number >= 0, got "
                          f"{getattr(self, name)!r}")
@@ -157,10 +183,22 @@ class PPOConfig:
   def steps_per_update(self) -> int:
     return self.num_envs * self.unroll_length * self.action_repeat
 
+  @property
+  def phases(self):
+    """The update's phases as ((loss phase, epochs), ...): one joint phase, or with
+    `supervision="phased"` a PPO phase and then a supervised one (a phase whose weight is 0 is
+    left out)."""
+    if self.supervision == "joint":
+      return (("joint", self.num_updates_per_batch),)
+    sup_epochs = self.sup_updates_per_batch or self.num_updates_per_batch
+    return tuple((name, n) for name, n, w in (("rl", self.num_updates_per_batch, self.w_rl),
+                                              ("sup", sup_epochs, self.w_sup)) if w > 0)
+
 
 LR_SCHEDULES = ("fixed", "adaptive")
+SUPERVISION = ("joint", "phased")
 # The adaptive schedule's bounds and factor (rsl_rl's).
-LR_MIN, LR_MAX, LR_FACTOR = 1e-5, 1e-2, 1.5
+LR_MIN, LR_MAX, LR_FACTOR = 1e-5, 1e-2, 1.5  # LR_MIN: `PPOConfig.min_learning_rate`'s default
 
 METHODS: Dict[str, Dict[str, Any]] = {
     "bor": dict(residual=True, w_rl=1.0, w_sup=10.0),
@@ -309,14 +347,16 @@ def shuffle_minibatches(rollout: losses.Rollout, key: jax.Array,
   return losses.take_minibatches(rollout, perm, num_minibatches)
 
 
-def adapt_learning_rate(opt_state, kl: jax.Array, desired_kl: float):
+def adapt_learning_rate(opt_state, kl: jax.Array, desired_kl: float,
+                        min_learning_rate: float = LR_MIN):
   """rsl_rl's adaptive step size on the `inject_hyperparams(adam)` state (the chain's second
-  element): ÷1.5 above 2 x `desired_kl`, x1.5 below half of it, within [LR_MIN, LR_MAX]."""
+  element): ÷1.5 above 2 x `desired_kl`, x1.5 below half of it, within
+  [min_learning_rate, LR_MAX]."""
   inner = opt_state[1]
   lr = inner.hyperparams["learning_rate"]
   lr = jnp.where(kl > 2.0 * desired_kl, lr / LR_FACTOR,
                  jnp.where(kl < 0.5 * desired_kl, lr * LR_FACTOR, lr))
-  lr = jnp.clip(lr, LR_MIN, LR_MAX)
+  lr = jnp.clip(lr, min_learning_rate, LR_MAX)
   inner = inner._replace(hyperparams={**inner.hyperparams, "learning_rate": lr})
   return (opt_state[0], inner) + tuple(opt_state[2:])
 
@@ -353,20 +393,32 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
   # must not shrink the other network's step through a shared global norm.
   clip = optax.clip_by_global_norm(cfg.max_grad_norm)
   adaptive = cfg.learning_rate_schedule == "adaptive"
-  adam = (optax.inject_hyperparams(optax.adam)(learning_rate=cfg.learning_rate) if adaptive
-          else optax.adam(cfg.learning_rate))
-  optimizer = optax.chain(
-      optax.multi_transform({"policy": clip, "value": clip},
-                            {"policy": "policy", "value": "value"}),
-      adam)
+
+  def make_optimizer(learning_rate, adaptive):
+    adam = (optax.inject_hyperparams(optax.adam)(learning_rate=learning_rate) if adaptive
+            else optax.adam(learning_rate))
+    return optax.chain(optax.multi_transform({"policy": clip, "value": clip},
+                                             {"policy": "policy", "value": "value"}), adam)
+
+  optimizer = make_optimizer(cfg.learning_rate, adaptive)
+  # Each phase's optimizer: the supervised phase of `supervision="phased"` at its own fixed step.
+  optimizers = {"joint": optimizer, "rl": optimizer,
+                "sup": make_optimizer(cfg.sup_learning_rate or cfg.learning_rate, False)}
   obs_keys = ("state", "privileged_state")
+  phases = cfg.phases
+
+  def init_opt_state(params):
+    """One Adam state; with `supervision="phased"`, one per phase ({"rl": ..., "sup": ...})."""
+    if cfg.supervision == "joint":
+      return optimizer.init(params)
+    return {name: optimizers[name].init(params) for name, _ in phases}
 
   def init(key: jax.Array) -> TrainingState:
     key, k_params = jax.random.split(key)
     params = networks_lib.init_params(nets, k_params)
     normalizer = {k: networks_lib.init_statistics(nets.observation_size[k][-1])
                   for k in obs_keys}
-    return TrainingState(params=params, opt_state=optimizer.init(params),
+    return TrainingState(params=params, opt_state=init_opt_state(params),
                          normalizer=normalizer, env_steps=jnp.zeros((), jnp.int64
                          if jax.config.jax_enable_x64 else jnp.int32),
                          update_steps=jnp.zeros((), jnp.int32), rng=key)
@@ -416,17 +468,43 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
 
   grad_fn = jax.value_and_grad(losses.compute_loss, has_aux=True)
 
-  def sgd_step(carry, minibatch: losses.Rollout):
+  def sgd_step(carry, minibatch: losses.Rollout, phase: str = "joint"):
     params, opt_state, normalizer = carry
-    (_, metrics), grads = grad_fn(params, normalizer, minibatch, nets, cfg)
-    if adaptive:  # the step size for this step, from the KL the current params reach
-      opt_state = adapt_learning_rate(opt_state, metrics["policy/kl"], cfg.desired_kl)
+    (_, metrics), grads = grad_fn(params, normalizer, minibatch, nets, cfg, phase)
+    if adaptive and phase != "sup":  # the step size for this step, from the KL it reaches
+      opt_state = adapt_learning_rate(opt_state, metrics["policy/kl"], cfg.desired_kl,
+                                      cfg.min_learning_rate)
       metrics["optimizer/learning_rate"] = opt_state[1].hyperparams["learning_rate"]
-    updates, opt_state = optimizer.update(grads, opt_state, params)
+    updates, opt_state = optimizers[phase].update(grads, opt_state, params)
     params = optax.apply_updates(params, updates)
     params = {**params, "policy": networks_lib.project_params(params["policy"], cfg.network)}
     metrics["grad_norm"] = optax.tree.norm(grads)
     return (params, opt_state, normalizer), metrics
+
+  def run_phases(params, opt_state, normalizer, whole, minibatch_fn, key):
+    """Every phase's epochs over the rollout `whole`: (params, opt_state, metrics).
+
+    The metrics are each phase's means over its steps, plus `policy/kl_last_epoch` (the KL of
+    its last epoch) and `policy/sup_error_first_epoch`; a later phase's metrics that an earlier phase also logs are named
+    `<phase>/<name>` (the supervised phase's `sup/kl`, `sup/clip_fraction`, ...).
+    """
+    metrics = {}
+    for i, (phase, epochs) in enumerate(phases):
+      state = opt_state if cfg.supervision == "joint" else opt_state[phase]
+      step = functools.partial(sgd_step, phase=phase)
+      (params, state, _), m = jax.lax.scan(
+          lambda c, k: jax.lax.scan(step, c, minibatch_fn(whole, k)),
+          (params, state, normalizer),
+          jax.random.split(jax.random.fold_in(key, i) if i else key, epochs))
+      opt_state = state if cfg.supervision == "joint" else {**opt_state, phase: state}
+      # The KL where the phase ends, and the supervised error on its first epoch, where each
+      # minibatch is new to this update's steps (the policy's error on fresh experience).
+      firsts = {"policy/kl_last_epoch": jnp.mean(m["policy/kl"][-1]),
+                "policy/sup_error_first_epoch": jnp.mean(m["policy/sup_error"][0])}
+      m = {**jax.tree.map(jnp.mean, m), **firsts}
+      for k, v in m.items():
+        metrics[k if k not in metrics else f"{phase}/{k.split('/', 1)[-1]}"] = v
+    return params, opt_state, metrics
 
   def make_steps(unroll_fn, gather_fn, minibatch_fn):
     """The two halves of one update from their device-dependent parts: `unroll_fn` as `unroll`,
@@ -447,15 +525,12 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
       whole = losses.with_targets(ts.params, ts.normalizer, whole, nets, cfg)
       # The loss normalizes with the statistics the rollout used, so the first epoch's ratio is
       # exactly 1; the new observations enter the statistics afterwards.
-      (params, opt_state, _), metrics = jax.lax.scan(
-          lambda c, k: jax.lax.scan(sgd_step, c, minibatch_fn(whole, k)),
-          (ts.params, ts.opt_state, ts.normalizer),
-          jax.random.split(k_sgd, cfg.num_updates_per_batch))
+      params, opt_state, metrics = run_phases(ts.params, ts.opt_state, ts.normalizer, whole,
+                                              minibatch_fn, k_sgd)
       normalizer = ts.normalizer
       if cfg.normalize_observations:
         normalizer = {k: networks_lib.update_statistics(normalizer[k], whole.transitions.obs[k])
                       for k in obs_keys}
-      metrics = jax.tree.map(jnp.mean, metrics)
       stats = dict(stats)
       for k in ROLLOUT_MEANS:  # sums over the whole batch's steps
         if k in stats:
