@@ -235,3 +235,25 @@ def test_phases_follow_the_weights_and_unknown_supervision_is_a_config_error():
 def test_unknown_learning_rate_schedule_is_a_config_error():
   with pytest.raises(config_lib.ConfigError, match="learning_rate_schedule must be one of"):
     ppo_lib.make_config("bor", learning_rate_schedule="cosine")
+
+
+@pytest.mark.slow
+def test_phased_rl_term_improves_on_a_biased_oracle():
+  """The RL term acts: on a point mass whose oracle holds it off the origin (a constant torque
+  bias, no torque-tracking reward), the phased update with an adaptive PPO step ends nearer the
+  origin than imitation and than the joint loss of eq. 9, which only copy the oracle
+  (benchmarks/biased_oracle.py)."""
+  sys.path.insert(0, os.path.join(REPO, "benchmarks"))
+  import biased_oracle
+  phased = {"supervision": "phased", "learning_rate_schedule": "adaptive"}
+  out = {name: biased_oracle.train_one(method, overrides, seed=0, updates=60, oracle_bias=1.0)
+         for name, method, overrides in (("il", "il", {}), ("joint", "bor", {}),
+                                         ("phased", "bor", phased))}
+  print(out)
+  # Measured (seed 0): |x| 0.35 m for IL and the joint loss (the oracle's own 0.25 m per axis),
+  # 0.25 m phased, at a PPO clip fraction of 0.19.
+  assert out["il"]["error"] > 0.3
+  assert out["phased"]["error"] < 0.85 * out["il"]["error"]
+  assert out["phased"]["error"] < 0.85 * out["joint"]["error"]
+  assert out["phased"]["return"] > out["il"]["return"] + 1.0
+  assert 0.05 < out["phased"]["clip"] < 0.4

@@ -1,6 +1,7 @@
 """A tiny env with a known oracle: a unit point mass in `dim` dimensions driven to the origin.
 
-  tau*   = m' (-kp x - kd v)                 the oracle knows the true mass m'
+  tau*   = m' (-kp x - kd v) + oracle_bias   the oracle knows the true mass m' (and, with
+                                             `oracle_bias`, is biased)
   tau_b  = base_gain (-kp x - kd v) + bias   the base policy is weak and biased
 
 so the residual target tau* - tau_b is a fixed linear function of (x, v) (for beta = 0, where
@@ -28,6 +29,8 @@ class PointMassConfig:
     dt: time step (s).
     kp, kd: oracle gains.
     base_gain, bias: base policy = base_gain * nominal PD + bias.
+    oracle_bias: a constant torque added to the oracle's (N): a biased oracle holds the mass
+      off the origin, where the reward peaks, so that only the RL term can do better than it.
     torque_reward: add R_tau = exp(-|tau - tau*|) (the paper's R_tau, kept by ResRL).
     max_position: |x| beyond which the episode terminates early.
   """
@@ -39,6 +42,7 @@ class PointMassConfig:
   kd: float = 3.0
   base_gain: float = 0.5
   bias: float = 0.5
+  oracle_bias: float = 0.0
   torque_reward: bool = True
   max_position: float = 2.0
 
@@ -67,6 +71,7 @@ class PointMassOracle:
     self.torque_limit = float(config.torque_limit)
     self.dt, self.kp, self.kd = float(config.dt), float(config.kp), float(config.kd)
     self.base_gain, self.bias = float(config.base_gain), float(config.bias)
+    self.oracle_bias = float(config.oracle_bias)
     self.torque_reward = bool(config.torque_reward)
     self.max_position = float(config.max_position)
 
@@ -85,7 +90,7 @@ class PointMassOracle:
   def torques(self, x: jax.Array, v: jax.Array, mass: jax.Array):
     """(base_torque, oracle_torque), each (dim,), for position x and velocity v."""
     pd = -self.kp * x - self.kd * v
-    return self.base_gain * pd + self.bias, mass * pd
+    return self.base_gain * pd + self.bias, mass * pd + self.oracle_bias
 
   def _obs(self, x, v, mass, base, oracle):
     state = jnp.concatenate([x, v, base])
