@@ -64,6 +64,12 @@ def summarize(rows: List[Dict[str, Any]], w_sup: float) -> Dict[str, Any]:
   return out
 
 
+def lr_text(s: Dict[str, Any]) -> str:
+  """The step size: the PPO steps' (and its schedule), then the supervised phase's if apart."""
+  text = f"{s['lr']:g} ({s['schedule']})"
+  return text if s["sup_lr"] is None else f"{text}; sup {s['sup_lr']:g}"
+
+
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   p.add_argument("--robot", default="kangaroo")
@@ -101,7 +107,9 @@ def main(argv=None):
     s.update(name=name, wall_s=wall, phases=" + ".join(
         f"{n} {p}" for p, n in out.config.phases),
              minibatches=out.config.num_minibatches, lr=out.config.learning_rate,
-             schedule=out.config.learning_rate_schedule)
+             schedule=out.config.learning_rate_schedule,
+             sup_lr=(out.config.sup_learning_rate or out.config.learning_rate
+                     if out.config.supervision == "phased" else None))
     results.append(s)
     print(f"{name}: {s['updates']} updates in {wall:.0f} s", flush=True)
 
@@ -114,7 +122,7 @@ def main(argv=None):
   f = lambda s, k, fmt: f"{s['first ' + k]:{fmt}} → {s['last ' + k]:{fmt}}"
   for s in results:
     lines.append(
-        f"| {s['name']} | {s['phases']}, {s['minibatches']}, {s['lr']:g} ({s['schedule']}) | "
+        f"| {s['name']} | {s['phases']}, {s['minibatches']}, {lr_text(s)} | "
         f"{f(s, 'policy/clip_fraction', '.2f')} | {f(s, 'policy/kl', '.3g')} | "
         f"{abs(s['first loss/policy']):.3g} → {abs(s['last loss/policy']):.3g} | "
         f"{f(s, 'sup_w', '.3g')} | {f(s, 'sup/kl', '.3g')} | {f(s, 'policy/std', '.2f')} | "
