@@ -5,7 +5,7 @@
 # train.run; the env's rollout program is the same for all of them and loads from the persistent
 # compilation cache after the first.
 #   OUT=/tmp/out [RUNS="E8 E4 E4_lr2.5e-4 E4_cap-1.5 E8_adaptive P4_8 P2_6"] \
-#     [STEPS=6000000] [TIMEOUT=200] bash benchmarks/large_batch_gpu.sh
+#     [STEPS=6000000] [TIMEOUT=200] [KEEP_EXPORT=RUN] bash benchmarks/large_batch_gpu.sh
 set -u
 OUT=${OUT:-/tmp/large_batch}
 RUNS=${RUNS:-"E8 E4 E4_lr2.5e-4 E4_cap-1.5"}
@@ -34,5 +34,9 @@ for r in $RUNS; do configs+=(--config "$r:$(preset "$r")") || exit 2; done
 python3 benchmarks/time_to_success.py --robot kangaroo --num-timesteps "$STEPS" --num-evals 6 \
   --timeout "$TIMEOUT" --out "$OUT/tts" "${configs[@]}" 2>&1 | grep -v "Failed to import" | tail -8
 python3 benchmarks/ppo_stats.py "$OUT"/tts/*/metrics.jsonl --every 6
+# KEEP_EXPORT=RUN keeps that run's final policy, for benchmarks/soak.py --learned kangaroo=DIR
+if [ -n "${KEEP_EXPORT:-}" ] && [ -d "$OUT/tts/$KEEP_EXPORT/export" ]; then
+  cp -r "$OUT/tts/$KEEP_EXPORT/export" "$OUT/export_$KEEP_EXPORT"
+fi
 rm -rf "$OUT"/tts/*/checkpoints "$OUT"/tts/*/exports "$OUT"/tts/*/tb "$OUT"/tts/*/export
 rm -f "$OUT"/tts/*.log
