@@ -68,8 +68,11 @@ def _tiny_cfg(**kw):
 
 
 @pytest.mark.slow
-def test_checkpoint_roundtrip_and_export_give_identical_actions(tmp_path):
-  cfg = _tiny_cfg()
+@pytest.mark.parametrize("supervision", ["joint", "phased"])
+def test_checkpoint_roundtrip_and_export_give_identical_actions(tmp_path, supervision):
+  # phased: one Adam state per phase, the PPO phase's with the adaptive step size in it
+  cfg = _tiny_cfg(**({} if supervision == "joint" else
+                     {"supervision": "phased", "learning_rate_schedule": "adaptive"}))
   env = envs.make("point_mass_oracle", residual=cfg.residual)
   result = trainer.train(env, cfg)
   ts, ppo = result.training_state, result.ppo
@@ -106,6 +109,9 @@ def test_checkpoint_roundtrip_and_export_give_identical_actions(tmp_path):
   ts_b, _, _ = ppo.training_step(restored, rs)
   for a, b in zip(jax.tree.leaves(ts_a.params), jax.tree.leaves(ts_b.params)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  if supervision == "phased":
+    assert set(restored.opt_state) == {"rl", "sup"}
+    assert float(restored.opt_state["rl"][1].hyperparams["learning_rate"]) != cfg.learning_rate
 
 
 def test_unknown_robot_lists_known_envs():
