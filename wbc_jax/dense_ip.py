@@ -47,7 +47,8 @@ while some directions of Q (a contact force's, regularized by `w_force` alone) a
   cost it would round the QP itself, and cost the flat directions (internal contact forces) their
   accuracy.
 * Hold. Near convergence (μ < `MU_HOLD`) a step that raises μ more than `MU_GROWTH`-fold comes from
-  a float32 Newton direction gone wrong; it is not taken, and the iterate stays.
+  a float32 Newton direction gone wrong; only `HOLD_STEP` of it is taken, which moves the iterate
+  (the iterate kept in place would give the same step at every later iteration).
 * Cap. z is capped at `MULTIPLIER_CAP`: on an infeasible QP it grows until float32 overflows, and
   the result is NaN; capped, the iterate stays finite and shows what the QP violates.
 
@@ -252,6 +253,11 @@ AUGMENTATION = 30.0
 # MU_GROWTH-fold is not taken (module docstring, "Hold").
 MU_HOLD = 1e-2
 MU_GROWTH = 3.0
+# A held step is replaced by this fraction of it: the iterate moves off the point whose direction
+# went wrong. Kept in place, it would stay there for good, since the same point gives the same
+# direction at every later iteration (one of tests/test_qp_acceptance.py's Bruce QPs stopped at a
+# gap of 1.7e-3 and 8e-3 of the torques that way; with a tenth of the step, 8e-6).
+HOLD_STEP = 0.1
 # The cap of z (module docstring, "Cap"), in the equilibrated QP's units, in which the multipliers
 # of feasible whole-body QPs stay orders of magnitude below it.
 MULTIPLIER_CAP = 1e8
@@ -401,7 +407,9 @@ def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
       mu_new = _sum(jnp.sum(jnp.where(rr, jnp.maximum(a, floor) * jnp.clip(c, z_floor, z_max),
                                       0.0)) for rr, a, c in zip(real, new[1], new[2])) / p
       hold = (mu < MU_HOLD) & (mu_new > MU_GROWTH * mu)
-      new = jax.tree.map(lambda old, a: jnp.where(hold, old, a), (x, s, z, y), new)
+      short = lambda v, dv: _tmap(lambda a, c: a + HOLD_STEP * alpha * c, v, dv)
+      held = short(x, dx), short(s, ds), short(z, dz), y + HOLD_STEP * alpha * dy
+      new = jax.tree.map(lambda h_, a: jnp.where(hold, h_, a), held, new)
     return new
 
   x, s, z, y = lax.fori_loop(0, iterations, step, (x, s, z, y))
