@@ -59,7 +59,6 @@ def score(result, env, num_envs: int = 64, steps: int = 50):
 
 
 def train_one(method, overrides, seed, updates, oracle_bias):
-  import numpy as np
   from train import ppo as ppo_lib
   from train import trainer
   from train.envs.point_mass import PointMassConfig, PointMassOracle

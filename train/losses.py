@@ -229,7 +229,7 @@ def compute_loss(params: Dict[str, Any], normalizer: Dict[str, networks_lib.Runn
       "policy/std": jnp.mean(jnp.exp(log_std)),
       "policy/sup_error": jnp.mean(jnp.abs(mean - data.sup_target)),
   }
-  loss = jnp.zeros(())
+  l_rl = l_sup = jnp.zeros(())
   if phase in ("joint", "rl"):
     if data.advantage is None:
       raise ValueError("compute_loss needs the value targets and advantages of `with_targets`")
@@ -242,13 +242,13 @@ def compute_loss(params: Dict[str, Any], normalizer: Dict[str, networks_lib.Runn
     l_value = value_loss(values, vs)
     h = entropy(log_std)
     l_rl = l_clip + cfg.value_cost * l_value - cfg.entropy_cost * h
-    loss = loss + cfg.w_rl * l_rl
     metrics.update({"loss/rl": l_rl, "loss/policy": l_clip, "loss/value": l_value,
                     "loss/entropy": h})
   if phase in ("joint", "sup"):
     l_sup = supervised_loss(mean, log_std, data.sup_target)
-    loss = loss + cfg.w_sup * l_sup
     metrics["loss/sup"] = l_sup
+  loss = total_loss(l_rl, l_sup, cfg.w_rl if phase != "sup" else 0.0,
+                    cfg.w_sup if phase != "rl" else 0.0)
   metrics["loss/total"] = loss
   return loss, metrics
 

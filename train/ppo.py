@@ -485,18 +485,19 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
     """Every phase's epochs over the rollout `whole`: (params, opt_state, metrics).
 
     The metrics are each phase's means over its steps, plus `policy/kl_last_epoch` (the KL of
-    its last epoch) and `policy/sup_error_first_epoch`; a later phase's metrics that an earlier phase also logs are named
-    `<phase>/<name>` (the supervised phase's `sup/kl`, `sup/clip_fraction`, ...).
+    its last epoch) and `policy/sup_error_first_epoch`; a later phase's metrics that an earlier
+    phase also logs are named `<phase>/<name>` (the supervised phase's `sup/kl`, ...).
     """
+    per_phase = cfg.supervision != "joint"  # opt_state is then {phase: state}
     metrics = {}
     for i, (phase, epochs) in enumerate(phases):
-      state = opt_state if cfg.supervision == "joint" else opt_state[phase]
+      state = opt_state[phase] if per_phase else opt_state
       step = functools.partial(sgd_step, phase=phase)
       (params, state, _), m = jax.lax.scan(
           lambda c, k: jax.lax.scan(step, c, minibatch_fn(whole, k)),
           (params, state, normalizer),
           jax.random.split(jax.random.fold_in(key, i) if i else key, epochs))
-      opt_state = state if cfg.supervision == "joint" else {**opt_state, phase: state}
+      opt_state = {**opt_state, phase: state} if per_phase else state
       # The KL where the phase ends, and the supervised error on its first epoch, where each
       # minibatch is new to this update's steps (the policy's error on fresh experience).
       firsts = {"policy/kl_last_epoch": jnp.mean(m["policy/kl"][-1]),

@@ -400,16 +400,16 @@ def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
     v2 = _tmap(lambda rr, a, c, d: jnp.where(rr, sigma * mu - a * c - d, 0.0), real, ds_a, dz_a, r2)
     dx, ds, dz, dy = newton(neg(r1), v2, neg(r3), -r4)
     alpha = 0.99 * jnp.minimum(step_length(s, ds), step_length(z, dz))
+    if stabilize:
+      # μ of the new iterate as the next step sees it (floored), against this step's; a step
+      # that raises it too far is shortened to `HOLD_STEP` of its length.
+      mu_new = _sum(jnp.sum(jnp.where(rr, jnp.maximum(a + alpha * da, floor) *
+                                      jnp.clip(c + alpha * dc, z_floor, z_max), 0.0))
+                    for rr, a, da, c, dc in zip(real, s, ds, z, dz)) / p
+      hold = (mu < MU_HOLD) & (mu_new > MU_GROWTH * mu)
+      alpha = jnp.where(hold, HOLD_STEP * alpha, alpha)
     upd = lambda v, dv: _tmap(lambda a, c: a + alpha * c, v, dv)
     new = upd(x, dx), upd(s, ds), upd(z, dz), y + alpha * dy
-    if stabilize:
-      # μ of the new iterate as the next step sees it (floored), against this step's.
-      mu_new = _sum(jnp.sum(jnp.where(rr, jnp.maximum(a, floor) * jnp.clip(c, z_floor, z_max),
-                                      0.0)) for rr, a, c in zip(real, new[1], new[2])) / p
-      hold = (mu < MU_HOLD) & (mu_new > MU_GROWTH * mu)
-      short = lambda v, dv: _tmap(lambda a, c: a + HOLD_STEP * alpha * c, v, dv)
-      held = short(x, dx), short(s, ds), short(z, dz), y + HOLD_STEP * alpha * dy
-      new = jax.tree.map(lambda h_, a: jnp.where(hold, h_, a), held, new)
     return new
 
   x, s, z, y = lax.fori_loop(0, iterations, step, (x, s, z, y))
