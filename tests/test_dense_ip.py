@@ -193,6 +193,32 @@ def test_non_finite_input_is_flagged(random_qps):
 
 
 @pytest.mark.slow
+def test_a_non_finite_step_keeps_the_last_finite_iterate(random_qps):
+  """A step that turns the iterate non-finite is not taken: with a matrix product that returns
+  NaN once the Newton weights z/s pass 1e3 (the iteration's middle on this QP), the solve ends
+  finite, on exactly the iterate of the last finite step."""
+  Q, q, A, b, G, h = [jnp.asarray(a[0], jnp.float32) for a in random_qps(28, 6, 44, 1, seed=3)]
+  layout = dense_ip.layout_for(28, 6, 44)
+  tiles = dense_ip.tile_qp(Q, q, A, b, G, h, layout)
+
+  def run(dot, iterations):
+    fn = jax.jit(lambda *t: dense_ip.solve_tiled(*t, n_real=layout.n_real, p_real=layout.p_real,
+                                                 m=layout.m, iterations=iterations, dot=dot))
+    return np.asarray(dense_ip._untile(fn(*tiles), layout).x)
+
+  def poisoned(a, b):
+    return jnp.where(jnp.max(jnp.abs(a)) > 1e3, jnp.nan, dense_ip.xla_dot(a, b))
+
+  iterations = 20
+  x = run(poisoned, iterations)
+  assert np.all(np.isfinite(x))
+  assert not np.array_equal(x, run(dense_ip.xla_dot, iterations))  # the poison did act
+  last = next((k for k in range(1, iterations) if np.array_equal(x, run(dense_ip.xla_dot, k))),
+              None)
+  assert last is not None and last > 1, last
+
+
+@pytest.mark.slow
 def test_controller_falls_back_with_dense(wbc_cases, cast):
   name, cfg, dyn, ref = wbc_cases[0]
   r = robots.load(name)

@@ -52,6 +52,13 @@ while some directions of Q (a contact force's, regularized by `w_force` alone) a
 * Cap. z is capped at `MULTIPLIER_CAP`: on an infeasible QP it grows until float32 overflows, and
   the result is NaN; capped, the iterate stays finite and shows what the QP violates.
 
+* Finite. A step whose iterate has a non-finite entry (a float32 Newton system gone singular; the
+  kernel rounds differently from XLA, with FMA contraction and Triton's approximate division,
+  `div.full.f32`, up to 2 ulp off) is not taken. The
+  iteration is deterministic, so every later step repeats it: the solve returns the last finite
+  iterate, and the caller's acceptance test (`wbc_jax.qp`) judges its residuals, as it does any
+  other. Non-finite QP data still give a non-finite x (the initial point is not finite).
+
 `stabilize=False` runs qpax's iteration on the QP as given.
 
 Why this form: qpax on a GPU spends each iteration in dozens of small batched cuSolver/cuBLAS
@@ -291,8 +298,8 @@ def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
       equalities (all Python ints; padding at the end of each tile).
     iterations: fixed number of interior point steps (Python int; no early exit).
     dot: matrix product for the matrix-matrix products.
-    stabilize: equilibrate, augment the Newton matrix, hold diverging steps and cap z (module
-      docstring); False runs qpax's iteration on the QP as given.
+    stabilize: equilibrate, augment the Newton matrix, hold diverging steps, cap z and keep the
+      last finite iterate (module docstring); False runs qpax's iteration on the QP as given.
 
   Returns:
     `Result` with tuples of padded tiles x[c], s[r], z[r], and y (M,), the multipliers of the QP
@@ -410,6 +417,14 @@ def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
       alpha = jnp.where(hold, HOLD_STEP * alpha, alpha)
     upd = lambda v, dv: _tmap(lambda a, c: a + alpha * c, v, dv)
     new = upd(x, dx), upd(s, ds), upd(z, dz), y + alpha * dy
+    if stabilize:
+      # A step with a non-finite entry is not taken: the iterate keeps its last finite value, for
+      # the caller's acceptance test to judge (module docstring, "Finite").
+      # (a float max over the tiles: Pallas' Triton lowering has no `reduce_and`)
+      bad = functools.reduce(jnp.maximum, [jnp.max(jnp.where(jnp.isfinite(a), 0.0, 1.0))
+                                           for a in jax.tree.leaves(new)])
+      finite = bad == 0.0
+      new = jax.tree.map(lambda a, c: jnp.where(finite, a, c), new, (x, s, z, y))
     return new
 
   x, s, z, y = lax.fori_loop(0, iterations, step, (x, s, z, y))
