@@ -68,6 +68,15 @@ def triton_ir(n: int, m: int, p: int, iterations: int, tiling: str = dense_ip.TI
   return captured["ir"]
 
 
+def _ptxas() -> str:
+  """The ptxas Triton itself picks for sm_90 (its PTX version follows that ptxas), else PATH's."""
+  try:
+    from triton.backends.nvidia import compiler
+    return compiler.get_ptxas(90).path
+  except (ImportError, AttributeError):
+    return shutil.which("ptxas") or "ptxas"
+
+
 def sass(ir: str, warps: int, workdir: str):
   """(ptxas info text, [(address, instruction)]) for the IR compiled at `warps`."""
   ttir = os.path.join(workdir, "kernel.ttir")
@@ -76,7 +85,7 @@ def sass(ir: str, warps: int, workdir: str):
   with open(ttir, "w") as f:
     f.write(ir)
   subprocess.run([sys.executable, "-c", _COMPILE, ttir, str(warps), ptx], check=True)
-  info = subprocess.run(["ptxas", "-arch=sm_90a", "-v", ptx, "-o", cubin], check=True,
+  info = subprocess.run([_ptxas(), "-arch=sm_90a", "-v", ptx, "-o", cubin], check=True,
                         capture_output=True, text=True).stderr
   import triton
   cuobjdump = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin",
