@@ -6,7 +6,7 @@ Each configuration trains BOR on `point_mass_oracle` (tiny networks, 50-step epi
 sample count, then scores the mean |policy − (τ* − τ_b)| along oracle-driven trajectories (the
 residual's error against its known target, N). Default configurations: the 512-env batch that the
 Kangaroo learning results use and large-batch candidates for a GPU (`train.params`). Prints a
-table: configuration, updates, Adam steps, error at each sample count.
+table: configuration, updates, Adam steps (every phase of an update), error at each sample count.
 """
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ def main() -> None:
       t0 = time.perf_counter()
       result = trainer.train(env, cfg)
       updates = len(result.metrics)
-      steps = updates * cfg.num_minibatches * cfg.num_updates_per_batch
+      steps = updates * cfg.num_minibatches * sum(epochs for _, epochs in cfg.phases)
       cells.append(f"{updates} / {steps} / {oracle_error(result, env):.3f} N "
                    f"({time.perf_counter() - t0:.0f} s)")
     print(f"| {name} | " + " | ".join(cells) + " |", flush=True)

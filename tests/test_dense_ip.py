@@ -67,6 +67,22 @@ def test_sweep_inverse_matches_numpy():
     np.testing.assert_allclose(inv32, np.linalg.inv(S), atol=1e-5 * np.abs(np.linalg.inv(S)).max())
 
 
+def test_pivot_floor_keeps_a_lost_pivot_finite():
+  """A pivot that float32 loses to cancellation (the Schur complement of [[1, 1], [1, 1 + 1e-9]]
+  rounds to 0) gives a non-finite inverse without the floor and a finite one with it; the floor
+  scales with the precision, and the slack floor maps a NaN to the floor as the kernel does."""
+  S = np.eye(16, dtype=np.float32)
+  S[:2, :2] = [[1.0, 1.0], [1.0, 1.0 + 1e-9]]
+  inv = jax.jit(dense_ip.sweep_inverse, static_argnums=(1, 2))
+  assert not np.all(np.isfinite(np.asarray(inv(jnp.asarray(S), 2, 0.0))))
+  floored = np.asarray(inv(jnp.asarray(S), 2, None))
+  assert np.all(np.isfinite(floored)) and np.abs(floored).max() < 1e7
+  assert dense_ip.pivot_floor(jnp.float32) == pytest.approx(dense_ip.PIVOT_FLOOR)
+  assert dense_ip.pivot_floor(jnp.float64) < 1e-14
+  out = np.asarray(dense_ip._floor(jnp.asarray([np.nan, -np.inf, 0.5, 2.0]), 1.0))
+  np.testing.assert_array_equal(out, [1.0, 1.0, 1.0, 2.0])
+
+
 @pytest.mark.parametrize("n,m,p", SIZES)
 @pytest.mark.slow
 def test_float32_matches_float64_qpax_on_random_qps(n, m, p, random_qps):

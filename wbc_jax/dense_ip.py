@@ -46,18 +46,23 @@ while some directions of Q (a contact force's, regularized by `w_force` alone) a
   direction that moves the floating base's wrench. It enters the Newton matrix only: added to the
   cost it would round the QP itself, and cost the flat directions (internal contact forces) their
   accuracy.
+* Pivot floor. The sweeps that invert H and F floor each pivot at `PIVOT_FLOOR` (1e-6 in
+  float32) times its diagonal entry: with weights z/s up to 1e8 / 3e-5, a Schur complement of H
+  can fall below float32's cancellation error, and its reciprocal then overflows the Newton step.
 * Hold. Near convergence (μ < `MU_HOLD`) a step that raises μ more than `MU_GROWTH`-fold comes from
   a float32 Newton direction gone wrong; only `HOLD_STEP` of it is taken, which moves the iterate
   (the iterate kept in place would give the same step at every later iteration).
 * Cap. z is capped at `MULTIPLIER_CAP`: on an infeasible QP it grows until float32 overflows, and
   the result is NaN; capped, the iterate stays finite and shows what the QP violates.
 
-* Finite. A step whose iterate has a non-finite entry (a float32 Newton system gone singular; the
-  kernel rounds differently from XLA, with FMA contraction and Triton's approximate division,
-  `div.full.f32`, up to 2 ulp off) is not taken. The
-  iteration is deterministic, so every later step repeats it: the solve returns the last finite
-  iterate, and the caller's acceptance test (`wbc_jax.qp`) judges its residuals, as it does any
-  other. Non-finite QP data still give a non-finite x (the initial point is not finite).
+* Finite. A step that leaves x or y non-finite (a float32 Newton system gone singular; the kernel
+  rounds differently from XLA, with FMA contraction and Triton's approximate division,
+  `div.full.f32`, up to 2 ulp off) is not taken: from there every later step would stay
+  non-finite. The iteration is deterministic, so every later step repeats it, and the solve
+  returns the last finite iterate, whose residuals the caller's acceptance test (`wbc_jax.qp`)
+  judges as it does any other's. A non-finite s or z is not a reason to stop: the next step's
+  floor (NaN -> the floor, in XLA as in the kernel, whose `maximum` is Triton's maxnum) and cap
+  bring it back. Non-finite QP data still give a non-finite x (the initial point is not finite).
 
 `stabilize=False` runs qpax's iteration on the QP as given.
 
@@ -147,7 +152,7 @@ def _iota(shape, dim):
   return lax.broadcasted_iota(jnp.int32, shape, dim)
 
 
-def sweep_inverse_tiled(S, reals):
+def sweep_inverse_tiled(S, reals, floor: float | None = None):
   """Inverse of a symmetric positive definite matrix, given in tiles, by the Gauss-Jordan sweep.
 
   Sweeping pivot k maps S to S̃ with
@@ -159,7 +164,7 @@ def sweep_inverse_tiled(S, reals):
   tiles above and on the diagonal, along the row in the tiles right of it: S is symmetric and only
   its upper tiles are kept and updated), the update is a rank-1 FMA, and `where` sets row/column k,
   so the routine lowers to Triton (no dynamic indexing). No pivoting: the pivots of an SPD matrix
-  are its Schur complements, > 0. The tiles only cut the padding (42 = 32 + 10 real of 32 + 16
+  are its Schur complements, > 0 (floored, against rounding, at `floor` of their diagonal). The tiles only cut the padding (42 = 32 + 10 real of 32 + 16
   rather than of 64); the arithmetic is that of the plain sweep.
 
   Args:
@@ -167,18 +172,24 @@ def sweep_inverse_tiled(S, reals):
       ignored (may be None). Padded rows and columns are zero, except 1 on the diagonal of the
       diagonal tiles' padding.
     reals: (K,) real pivots per tile (Python ints); the padding sits at the end of each tile.
+    floor: each pivot is floored at `floor` × |its diagonal entry before the sweep| (None:
+      `pivot_floor` of the dtype; 0: off).
 
   Returns:
     K × K nested tuple: the upper tiles of S⁻¹ (identity on the padding), None below.
   """
   K = len(S)
   S = [[S[i][j] if i <= j else None for j in range(K)] for i in range(K)]
+  floor = pivot_floor(S[0][0].dtype) if floor is None else float(floor)
   for c in range(K):
     t = S[c][c].shape[0]
     rows, cols = _iota((t, t), 0), _iota((t, t), 1)
     # The padding is never swept; flipping its sign makes the final negation return it as +1.
     S[c][c] = jnp.where((rows == cols) & (rows >= reals[c]), -S[c][c], S[c][c])
 
+  # |S_kk| before any sweep, per tile: a pivot is floored at `floor` times it.
+  diag0 = [jnp.abs(jnp.sum(jnp.where(_iota(S[c][c].shape, 0) == _iota(S[c][c].shape, 1),
+                                     S[c][c], 0.0), axis=1)) for c in range(K)]
   for c in range(K):
     idx = _iota((S[c][c].shape[0],), 0)
 
@@ -187,7 +198,10 @@ def sweep_inverse_tiled(S, reals):
       # Entries of column k (= row k) in each tile row i: from S[i][c] (i ≤ c) or S[c][i] (i > c).
       col = [jnp.sum(jnp.where(ek[None, :], S[i][c], 0.0), axis=1) if i <= c
              else jnp.sum(jnp.where(ek[:, None], S[c][i], 0.0), axis=0) for i in range(K)]
-      dinv = 1.0 / jnp.sum(jnp.where(ek, col[c], 0.0))  # 1 / S[k, k]
+      d = jnp.sum(jnp.where(ek, col[c], 0.0))  # S[k, k]
+      if floor > 0:
+        d = _floor(d, floor * jnp.sum(jnp.where(ek, diag0[c], 0.0)))
+      dinv = 1.0 / d
       u = [ci * dinv for ci in col]
       v = [jnp.where(ek, -dinv, ui) if i == c else ui for i, ui in enumerate(u)]  # new row/col k
       S = [[S[i][j] - u[i][:, None] * col[j][None, :] if i <= j else None for j in range(K)]
@@ -202,12 +216,23 @@ def sweep_inverse_tiled(S, reals):
   return tuple(tuple(-S[i][j] if i <= j else None for j in range(K)) for i in range(K))
 
 
-def sweep_inverse(S: jax.Array, n: int) -> jax.Array:
-  """S⁻¹ of one SPD (K, K) tile by `sweep_inverse_tiled`.
+def sweep_inverse(S: jax.Array, n: int, floor: float | None = None) -> jax.Array:
+  """S⁻¹ of one SPD (K, K) tile by `sweep_inverse_tiled` (`floor` as there).
 
   Rows and columns ≥ n are padding (zero, 1 on the diagonal); the n real pivots are swept.
   """
-  return sweep_inverse_tiled(((S,),), (n,))[0][0]
+  return sweep_inverse_tiled(((S,),), (n,), floor)[0][0]
+
+
+def _floor(v: jax.Array, lo) -> jax.Array:
+  """max(v, lo), with NaN -> lo: the kernel's `maximum` (Triton's maxnum) already returns lo
+  for a NaN, XLA's returns NaN; written out, both backends do the same."""
+  return jnp.where(v > lo, v, lo)
+
+
+def _cap(v: jax.Array, hi) -> jax.Array:
+  """min(v, hi) for v that is not NaN (`_floor` first)."""
+  return jnp.where(v < hi, v, hi)
 
 
 def _step_length(v: jax.Array, dv: jax.Array) -> jax.Array:
@@ -251,6 +276,20 @@ def _qmv(Q, x):
 # Measured on walking states of all three robots (docs/results.md, "The slack floor").
 FLOAT32_FLOOR = 3e-5
 
+
+# A sweep pivot (a Schur complement of an SPD matrix, > 0 in exact arithmetic) is floored at this
+# fraction of its diagonal entry before the sweep, in float32 (scaled by the machine epsilon in
+# other precisions): below it, float32 has lost the pivot to cancellation, and 1/pivot blows up
+# (the dynamic regularization of QDLDL and Clarabel's LDLᵀ). On Bruce's GPU soak it removed the
+# non-finite solves (docs/results.md, "QP fallbacks by reason"); on 1,000 walking states per
+# robot, floors up to 1e-6 leave every solve as it was (1e-5 does not). 0: off.
+PIVOT_FLOOR = 1e-6
+
+
+def pivot_floor(dtype) -> float:
+  """`PIVOT_FLOOR` in float32, scaled by ε(dtype) / ε(float32) in other precisions."""
+  eps = float(jnp.finfo(dtype).eps)
+  return float(PIVOT_FLOOR) * eps / float(jnp.finfo(jnp.float32).eps)
 
 # ρ max diag AᵀA of the augmented Newton matrix, in units of max diag Q (module docstring). Chosen
 # on whole-body QPs of randomized rollouts at β = 1 against float64: a tenth of it leaves more of
@@ -298,8 +337,9 @@ def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
       equalities (all Python ints; padding at the end of each tile).
     iterations: fixed number of interior point steps (Python int; no early exit).
     dot: matrix product for the matrix-matrix products.
-    stabilize: equilibrate, augment the Newton matrix, hold diverging steps, cap z and keep the
-      last finite iterate (module docstring); False runs qpax's iteration on the QP as given.
+    stabilize: equilibrate, augment the Newton matrix, floor the sweeps' pivots, hold diverging
+      steps, cap z and keep the last finite iterate (module docstring); False runs qpax's
+      iteration on the QP as given.
 
   Returns:
     `Result` with tuples of padded tiles x[c], s[r], z[r], and y (M,), the multipliers of the QP
@@ -319,6 +359,7 @@ def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
   floor = slack_floor(dtype)
   z_floor = floor * scale  # the floor of z in the given problem's units
   z_max = MULTIPLIER_CAP if stabilize else jnp.inf
+  pivots = pivot_floor(dtype) if stabilize else 0.0  # the sweeps' pivot floor
 
   def hessian(w):
     """Upper tiles of Q + Gᵀ diag(w) G (+ ρ AᵀA, stabilized; w = None: Q + GᵀG)."""
@@ -334,12 +375,12 @@ def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
 
   def schur(H):
     """H⁻¹, A H⁻¹ and F⁻¹ = (A H⁻¹ Aᵀ + I_pad)⁻¹."""
-    Hinv = sweep_inverse_tiled(H, n_real)
+    Hinv = sweep_inverse_tiled(H, n_real, pivots)
     AHinv = tuple(_sum(dot(A[c], Hinv[c][d] if c <= d else Hinv[d][c].T) for c in range(nc))
                   for d in range(nc))
     F = _sum(dot(AHinv[d], At[d]) for d in range(nc))
     F = jnp.where(eq_pad, 1.0, F)
-    return Hinv, AHinv, sweep_inverse(F, m)
+    return Hinv, AHinv, sweep_inverse(F, m, pivots)
 
   def a_mv(x):  # A x
     return _sum(_mv(Ac, xc) for Ac, xc in zip(A, x))
@@ -376,8 +417,8 @@ def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
 
   def step(_, state):
     x, s, z, y = state
-    s = _tmap(lambda rr, a: jnp.where(rr, jnp.maximum(a, floor), 1.0), real, s)
-    z = _tmap(lambda rr, a: jnp.where(rr, jnp.clip(a, z_floor, z_max), 0.0), real, z)
+    s = _tmap(lambda rr, a: jnp.where(rr, _floor(a, floor), 1.0), real, s)
+    z = _tmap(lambda rr, a: jnp.where(rr, _cap(_floor(a, z_floor), z_max), 0.0), real, z)
     r1 = _tmap(lambda a, qc, c, d: a + qc + c + d, _qmv(Q, x), q, a_mtv(y), _bmtv(G, z))
     r2 = _tmap(jnp.multiply, s, z)
     r3 = _tmap(lambda a, sr, hr: a + sr - hr, _bmv(G, x), s, h)
@@ -410,19 +451,20 @@ def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
     if stabilize:
       # μ of the new iterate as the next step sees it (floored), against this step's; a step
       # that raises it too far is shortened to `HOLD_STEP` of its length.
-      mu_new = _sum(jnp.sum(jnp.where(rr, jnp.maximum(a + alpha * da, floor) *
-                                      jnp.clip(c + alpha * dc, z_floor, z_max), 0.0))
+      mu_new = _sum(jnp.sum(jnp.where(rr, _floor(a + alpha * da, floor) *
+                                      _cap(_floor(c + alpha * dc, z_floor), z_max), 0.0))
                     for rr, a, da, c, dc in zip(real, s, ds, z, dz)) / p
       hold = (mu < MU_HOLD) & (mu_new > MU_GROWTH * mu)
       alpha = jnp.where(hold, HOLD_STEP * alpha, alpha)
     upd = lambda v, dv: _tmap(lambda a, c: a + alpha * c, v, dv)
     new = upd(x, dx), upd(s, ds), upd(z, dz), y + alpha * dy
     if stabilize:
-      # A step with a non-finite entry is not taken: the iterate keeps its last finite value, for
-      # the caller's acceptance test to judge (module docstring, "Finite").
+      # A step that leaves x or y non-finite is not taken: the iterate keeps its last finite
+      # value, for the caller's acceptance test to judge (module docstring, "Finite"). Non-finite
+      # s and z are not checked: the next step's floor and cap reset them.
       # (a float max over the tiles: Pallas' Triton lowering has no `reduce_and`)
       bad = functools.reduce(jnp.maximum, [jnp.max(jnp.where(jnp.isfinite(a), 0.0, 1.0))
-                                           for a in jax.tree.leaves(new)])
+                                           for a in jax.tree.leaves((new[0], new[3]))])
       finite = bad == 0.0
       new = jax.tree.map(lambda a, c: jnp.where(finite, a, c), new, (x, s, z, y))
     return new
