@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # BOR on Kangaroo at 8192 envs on one GPU, configuration against configuration: evaluation
 # success against training time, PPO's clip fraction, KL and std per update, and the update's
-# share of the step (docs/results.md, "BOR at 8192 envs on one H200"). Each configuration is one
+# share of the step (docs/results.md, "BOR at 8192 envs on one GPU"). Each configuration is one
 # train.run; the env's rollout program is the same for all of them and loads from the persistent
 # compilation cache after the first.
 #   OUT=/tmp/out [RUNS="E8 E4 E4_lr2.5e-4 E4_cap-1.5 E8_adaptive P4_8 P2_6"] \

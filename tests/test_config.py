@@ -96,19 +96,20 @@ def test_backend_defaults_differ_and_flags_win():
 def test_batch_settings_follow_the_users_batch():
   from train import params
   large = params.ppo_defaults("kangaroo", "gpu")
-  assert (large["unroll_length"], large["num_minibatches"], large["num_updates_per_batch"]) == (
-      16, 16, 8)
+  assert (large["unroll_length"], large["num_minibatches"], large["num_updates_per_batch"],
+          large["sup_updates_per_batch"], large["supervision"]) == (16, 16, 4, 8, "phased")
   # A small batch on a GPU trains with the small batch's settings, as a CPU does.
   for small in (params.ppo_defaults("kangaroo", "gpu", 512),
                 params.ppo_defaults("kangaroo", "gpu", "512"),
                 params.ppo_defaults("kangaroo", "cpu")):
     assert (small["unroll_length"], small["num_minibatches"],
             small["num_updates_per_batch"]) == (32, 4, 16)
+    assert "supervision" not in small  # the config's default, "joint"
   assert params.ppo_defaults("kangaroo", "gpu", 512)["num_envs"] == 512
   # A large batch on a CPU takes the large batch's settings; the user's own flags still win.
   cfg = run.default_config("kangaroo", "bor", {"num_envs": 4096, "num_minibatches": 8})
-  assert (cfg.num_envs, cfg.unroll_length, cfg.num_minibatches,
-          cfg.num_updates_per_batch) == (4096, 16, 8, 8)
+  assert (cfg.num_envs, cfg.unroll_length, cfg.num_minibatches, cfg.num_updates_per_batch,
+          cfg.supervision, cfg.phases) == (4096, 16, 8, 4, "phased", (("rl", 4), ("sup", 8)))
   # A batch that is not a number is left to the config's own error.
   with pytest.raises(config.ConfigError, match="num_envs"):
     run.default_config("kangaroo", "bor", {"num_envs": "many"})

@@ -263,3 +263,27 @@ def test_phased_rl_term_improves_on_a_biased_oracle():
   assert out["phased"]["error"] < 0.85 * out["joint"]["error"]
   assert out["phased"]["return"] > out["il"]["return"] + 1.0
   assert 0.05 < out["phased"]["clip"] < 0.4
+
+
+@pytest.mark.slow
+def test_large_batch_defaults_per_sample_on_the_point_mass():
+  """`train.params`' large-batch settings (the phased update) against the joint loss at 8 epochs
+  that they replaced, and against the small-batch settings, after 262,144 samples of the
+  point-mass task (tiny networks, seed 0). Measured on seeds 0-2: 0.163-0.176 N against
+  0.209-0.243 N for the joint loss, and 0.042-0.047 N at 512 envs (docs/results.md, "Large
+  batches per sample, on the point mass"): per sample the large batch is 3.7-4x behind."""
+  from train import params
+  env = envs.make("point_mass_oracle", residual=True)
+
+  def error(num_envs, **extra):
+    cfg = ppo_lib.make_config("bor", episode_length=50, num_timesteps=262_144, seed=0, **TINY)
+    cfg = config_lib.override(cfg, {"num_envs": num_envs, **params.batch_defaults(num_envs),
+                                    **extra})
+    return _oracle_error(trainer.train(env, cfg), env)
+
+  large = error(8192)
+  joint = error(8192, supervision="joint", num_updates_per_batch=8,
+                learning_rate_schedule="fixed", learning_rate=5e-4)
+  small = error(512)
+  assert large < 0.85 * joint, (large, joint)
+  assert large < 5.0 * small, (large, small)

@@ -4,7 +4,7 @@
 under the user's own flags: the env's settings, the batch of the backend (`jax.default_backend()`)
 or the user's own, and the rollout, minibatches, epochs and step size chosen for that batch: a CPU
 trains a handful of envs, for tests and a first look; a GPU trains thousands (docs/results.md,
-"BOR at 8192 envs on one H200").
+"BOR at 8192 envs on one GPU").
 """
 
 from __future__ import annotations
@@ -27,16 +27,22 @@ BIPED = {
 }
 
 # Per batch: the rollout, minibatches and epochs measured for a batch of B envs (docs/results.md,
-# "BOR at 8192 envs on one H200" and "BOR, IL and ResRL to 3 M steps"). The paper trains one env with
+# "BOR at 8192 envs on one GPU" and "BOR, IL and ResRL to 3 M steps"). The paper trains one env with
 # many gradient steps per sample; a few envs (a CPU, or a small GPU run) keep that ratio with 16
 # epochs of 4 minibatches of 32-step sequences (64 Adam steps per rollout), which reached 85%
-# success after 3M steps at 512 envs. From 2048 envs on, 16-step sequences in 16 minibatches
-# of 8 epochs reached 80% in less training time: 109 s at 8192 envs on one H200, where the small
-# preset at 512 envs reached 85% after 149 s on one H100 (with the controller of 2026-12-13).
+# success after 3M steps at 512 envs. From 2048 envs on, 16-step sequences in 16 minibatches, and
+# the update in two phases (`supervision="phased"`): 4 PPO epochs on w_rl L_rl at rsl_rl's adaptive
+# step size (KL 0.01, from 1e-5, floor 1e-7), then 8 supervised epochs on w_sup L_sup at 5e-4.
+# At 8192 envs on one H100 that reached 94.5% success after 75 s of training (6.0 M steps) with
+# PPO's clip fraction at 0.10-0.20 and KL at 0.008-0.014, where the joint loss at 8 epochs (the
+# earlier default) kept the clip fraction at 0.96-0.99 and the KL at 7-18, and reached 80% at 109 s
+# at best (9.8 M steps).
 SMALL_BATCH = {"unroll_length": 32, "num_minibatches": 4, "num_updates_per_batch": 16,
                "learning_rate": 5e-4}
-LARGE_BATCH = {"unroll_length": 16, "num_minibatches": 16, "num_updates_per_batch": 8,
-               "learning_rate": 5e-4}
+LARGE_BATCH = {"unroll_length": 16, "num_minibatches": 16, "supervision": "phased",
+               "num_updates_per_batch": 4, "sup_updates_per_batch": 8,
+               "learning_rate_schedule": "adaptive", "learning_rate": 1e-5,
+               "min_learning_rate": 1e-7, "sup_learning_rate": 5e-4}
 LARGE_BATCH_FROM = 2048
 
 # Per backend, the batch: a CPU trains a handful of envs, a GPU thousands.
