@@ -2,12 +2,14 @@
 # Large-batch BOR on Kangaroo on one GPU: evaluation success against training time, the time to
 # the first update with a warm compilation cache, and training against the env alone at the same
 # batch (docs/results.md, "Training throughput").
-#   OUT=/tmp/out [ADAPTIVE=1] bash benchmarks/train_gpu.sh
+#   OUT=/tmp/out [JOINT=1] bash benchmarks/train_gpu.sh
 # (a cold start spends about 110 s compiling the update and 76 s the evaluator on an H200)
 set -u
 OUT=${OUT:-/tmp/train_gpu}
 mkdir -p "$OUT"
-A="num_envs=8192,unroll_length=16,num_minibatches=16,num_updates_per_batch=8"
+# train.params' GPU defaults, spelled out: 16 minibatches, the phased update (4 PPO epochs at the
+# adaptive step size, 8 supervised epochs).
+A="num_envs=8192,unroll_length=16,num_minibatches=16,supervision=phased,num_updates_per_batch=4,sup_updates_per_batch=8,learning_rate_schedule=adaptive,learning_rate=1e-5,min_learning_rate=1e-7,sup_learning_rate=5e-4"
 sets() { echo "$1" | tr ',' '\n' | sed 's/^/--set /' | tr '\n' ' '; }
 nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null
 quiet() { grep -v "Failed to import"; }
@@ -20,9 +22,10 @@ python3 -m train.run --robot kangaroo --out /tmp/train_gpu_warm --overwrite --nu
   2>&1 | grep -E "first update|^update" | head -2
 python3 benchmarks/train_throughput.py --robot kangaroo --num-envs 8192 --updates 3 \
   $(sets "${A#num_envs=8192,}") --out "$OUT/throughput.md" 2>&1 | quiet | tail -5
-if [ "${ADAPTIVE:-0}" = 1 ]; then  # the same batch with rsl_rl's adaptive step size
+if [ "${JOINT:-0}" = 1 ]; then  # the same batch with the joint loss of eq. 9 at 8 epochs
   python3 benchmarks/time_to_success.py --robot kangaroo --num-timesteps 6000000 --num-evals 7 \
-    --timeout 150 --out "$OUT/tts2" --config "A_adaptive:$A,learning_rate_schedule=adaptive" \
+    --timeout 150 --out "$OUT/tts2" --config \
+    "E8:num_envs=8192,unroll_length=16,num_minibatches=16,num_updates_per_batch=8,supervision=joint,learning_rate_schedule=fixed,learning_rate=5e-4,checkpoint_every=20" \
     2>&1 | quiet | tail -3
 fi
 for f in "$OUT"/tts*/*.log; do echo "== $f"; grep -v "^update" "$f" | quiet | tail -4; grep "^update" "$f" | sed -n '1p;$p'; done
