@@ -46,9 +46,10 @@ while some directions of Q (a contact force's, regularized by `w_force` alone) a
   direction that moves the floating base's wrench. It enters the Newton matrix only: added to the
   cost it would round the QP itself, and cost the flat directions (internal contact forces) their
   accuracy.
-* Pivot floor. The sweeps that invert H and F floor each pivot at `PIVOT_FLOOR` (1e-6 in
-  float32) times its diagonal entry: with weights z/s up to 1e8 / 3e-5, a Schur complement of H
-  can fall below float32's cancellation error, and its reciprocal then overflows the Newton step.
+* Pivot floor. The sweeps that invert H and F take each pivot's magnitude, at least
+  `PIVOT_FLOOR` (1e-6 in float32) times its diagonal entry: with weights z/s up to 1e8 / 3e-5, a
+  Schur complement of H can fall below float32's cancellation error, and its reciprocal then
+  overflows the Newton step.
 * Hold. Near convergence (μ < `MU_HOLD`) a step that raises μ more than `MU_GROWTH`-fold comes from
   a float32 Newton direction gone wrong; only `HOLD_STEP` of it is taken, which moves the iterate
   (the iterate kept in place would give the same step at every later iteration).
@@ -164,7 +165,8 @@ def sweep_inverse_tiled(S, reals, floor: float | None = None):
   tiles above and on the diagonal, along the row in the tiles right of it: S is symmetric and only
   its upper tiles are kept and updated), the update is a rank-1 FMA, and `where` sets row/column k,
   so the routine lowers to Triton (no dynamic indexing). No pivoting: the pivots of an SPD matrix
-  are its Schur complements, > 0 (floored, against rounding, at `floor` of their diagonal). The tiles only cut the padding (42 = 32 + 10 real of 32 + 16
+  are its Schur complements, > 0 (against rounding: their magnitude, at least `floor` of their
+  diagonal). The tiles only cut the padding (42 = 32 + 10 real of 32 + 16
   rather than of 64); the arithmetic is that of the plain sweep.
 
   Args:
@@ -172,8 +174,8 @@ def sweep_inverse_tiled(S, reals, floor: float | None = None):
       ignored (may be None). Padded rows and columns are zero, except 1 on the diagonal of the
       diagonal tiles' padding.
     reals: (K,) real pivots per tile (Python ints); the padding sits at the end of each tile.
-    floor: each pivot is floored at `floor` × |its diagonal entry before the sweep| (None:
-      `pivot_floor` of the dtype; 0: off).
+    floor: each pivot is replaced by its magnitude, at least `floor` × |its diagonal entry before
+      the sweep| (None: `pivot_floor` of the dtype; 0: off).
 
   Returns:
     K × K nested tuple: the upper tiles of S⁻¹ (identity on the padding), None below.
@@ -199,8 +201,8 @@ def sweep_inverse_tiled(S, reals, floor: float | None = None):
       col = [jnp.sum(jnp.where(ek[None, :], S[i][c], 0.0), axis=1) if i <= c
              else jnp.sum(jnp.where(ek[:, None], S[c][i], 0.0), axis=0) for i in range(K)]
       d = jnp.sum(jnp.where(ek, col[c], 0.0))  # S[k, k]
-      if floor > 0:
-        d = _floor(d, floor * jnp.sum(jnp.where(ek, diag0[c], 0.0)))
+      if floor > 0:  # |d|, at least `floor` of its diagonal (NaN: the floor)
+        d = _floor(jnp.abs(d), floor * jnp.sum(jnp.where(ek, diag0[c], 0.0)))
       dinv = 1.0 / d
       u = [ci * dinv for ci in col]
       v = [jnp.where(ek, -dinv, ui) if i == c else ui for i, ui in enumerate(u)]  # new row/col k
@@ -277,12 +279,15 @@ def _qmv(Q, x):
 FLOAT32_FLOOR = 3e-5
 
 
-# A sweep pivot (a Schur complement of an SPD matrix, > 0 in exact arithmetic) is floored at this
-# fraction of its diagonal entry before the sweep, in float32 (scaled by the machine epsilon in
-# other precisions): below it, float32 has lost the pivot to cancellation, and 1/pivot blows up
-# (the dynamic regularization of QDLDL and Clarabel's LDLᵀ). On Bruce's GPU soak it removed the
-# non-finite solves (docs/results.md, "QP fallbacks by reason"); on 1,000 walking states per
-# robot, floors up to 1e-6 leave every solve as it was (1e-5 does not). 0: off.
+# A sweep pivot (a Schur complement of an SPD matrix, > 0 in exact arithmetic) is taken as its
+# magnitude, at least this fraction of its diagonal entry before the sweep, in float32 (scaled by
+# the machine epsilon in other precisions), as in Gill, Murray and Wright's modified Cholesky:
+# there float32 has lost the pivot to cancellation, and 1/pivot blows up. A negative pivot keeps
+# its magnitude rather than the floor: on a badly scaled matrix (an infeasible QP's first Newton
+# matrix, `tests/test_wbc.py`) a lost pivot can be large and negative, and 1/floor would blow the
+# remaining pivots up in turn. On Bruce's GPU soak the floor removed the non-finite solves
+# (docs/results.md, "QP fallbacks by reason"); on 1,000 walking states per robot, floors up to
+# 1e-6 leave every solve as it was (1e-5 does not). 0: off.
 PIVOT_FLOOR = 1e-6
 
 
