@@ -285,9 +285,10 @@ FLOAT32_FLOOR = 3e-5
 # there float32 has lost the pivot to cancellation, and 1/pivot blows up. A negative pivot keeps
 # its magnitude rather than the floor: on a badly scaled matrix (an infeasible QP's first Newton
 # matrix, `tests/test_wbc.py`) a lost pivot can be large and negative, and 1/floor would blow the
-# remaining pivots up in turn. On Bruce's GPU soak the floor removed the non-finite solves
-# (docs/results.md, "QP fallbacks by reason"); on 1,000 walking states per robot, floors up to
-# 1e-6 leave every solve as it was (1e-5 does not). 0: off.
+# remaining pivots up in turn. On Bruce's GPU soak the floor (in a first form that floored a
+# negative pivot too) removed the non-finite solves (docs/results.md, "QP fallbacks by reason");
+# on 1,000 walking states per robot, floors up to 1e-6 leave every solve as it was (1e-5 does
+# not). 0: off.
 PIVOT_FLOOR = 1e-6
 
 
