@@ -366,6 +366,8 @@ def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
   z_floor = floor * scale  # the floor of z in the given problem's units
   z_max = MULTIPLIER_CAP if stabilize else jnp.inf
   pivots = pivot_floor(dtype) if stabilize else 0.0  # the sweeps' pivot floor
+  floor_s = lambda v: _floor(v, floor)  # what every step does to s and z first
+  clamp_z = lambda v: _cap(_floor(v, z_floor), z_max)
 
   def hessian(w):
     """Upper tiles of Q + Gᵀ diag(w) G (+ ρ AᵀA, stabilized; w = None: Q + GᵀG)."""
@@ -423,8 +425,8 @@ def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
 
   def step(_, state):
     x, s, z, y = state
-    s = _tmap(lambda rr, a: jnp.where(rr, _floor(a, floor), 1.0), real, s)
-    z = _tmap(lambda rr, a: jnp.where(rr, _cap(_floor(a, z_floor), z_max), 0.0), real, z)
+    s = _tmap(lambda rr, a: jnp.where(rr, floor_s(a), 1.0), real, s)
+    z = _tmap(lambda rr, a: jnp.where(rr, clamp_z(a), 0.0), real, z)
     r1 = _tmap(lambda a, qc, c, d: a + qc + c + d, _qmv(Q, x), q, a_mtv(y), _bmtv(G, z))
     r2 = _tmap(jnp.multiply, s, z)
     r3 = _tmap(lambda a, sr, hr: a + sr - hr, _bmv(G, x), s, h)
@@ -457,8 +459,8 @@ def solve_tiled(Q, q, A, b, G, h, *, n_real, p_real, m: int, iterations: int,
     if stabilize:
       # μ of the new iterate as the next step sees it (floored), against this step's; a step
       # that raises it too far is shortened to `HOLD_STEP` of its length.
-      mu_new = _sum(jnp.sum(jnp.where(rr, _floor(a + alpha * da, floor) *
-                                      _cap(_floor(c + alpha * dc, z_floor), z_max), 0.0))
+      mu_new = _sum(jnp.sum(jnp.where(rr, floor_s(a + alpha * da) * clamp_z(c + alpha * dc),
+                                      0.0))
                     for rr, a, da, c, dc in zip(real, s, ds, z, dz)) / p
       hold = (mu < MU_HOLD) & (mu_new > MU_GROWTH * mu)
       alpha = jnp.where(hold, HOLD_STEP * alpha, alpha)
