@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# A trained BOR policy in the soak: for each robot, BOR at train.run's GPU defaults (evaluation
+# success against training time, benchmarks/time_to_success.py), then benchmarks/soak.py on the
+# base controller, the oracle and that policy at β = 1.0 and 1.5 (docs/results.md, "Soak").
+#   OUT=/tmp/out ROBOTS="h1_2 bruce" [STEPS=6000000] [TIMEOUT=300] [SOAK_STEPS=1000000] \
+#     [SOAK_ENVS=4096] bash benchmarks/soak_gpu.sh
+# A robot whose training does not finish within TIMEOUT writes no policy; its soak then runs the
+# base controller and the oracle alone.
+set -u
+OUT=${OUT:-/tmp/soak_gpu}
+ROBOTS=${ROBOTS:-"kangaroo h1_2 bruce"}
+STEPS=${STEPS:-6000000}
+TIMEOUT=${TIMEOUT:-300}
+mkdir -p "$OUT"
+nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null
+quiet() { grep -v "Failed to import"; }
+for r in $ROBOTS; do
+  echo "== $r"
+  python3 benchmarks/time_to_success.py --robot "$r" --num-timesteps "$STEPS" --num-evals 3 \
+    --timeout "$TIMEOUT" --out "$OUT/$r" --config "defaults:checkpoint_every=1000" 2>&1 | quiet | tail -4
+  policies=base,oracle; learned=()
+  if [ -d "$OUT/$r/defaults/export" ]; then
+    cp -r "$OUT/$r/defaults/export" "$OUT/export_$r"
+    learned=(--learned "$r=$OUT/export_$r")
+  fi
+  python3 benchmarks/soak.py --robots "$r" --betas 1.0,1.5 --policies "$policies" "${learned[@]}" \
+    --steps "${SOAK_STEPS:-1000000}" --envs "${SOAK_ENVS:-4096}" --out "$OUT/soak_$r.md" 2>&1 | quiet | tail -9
+  rm -rf "$OUT/$r"/*/checkpoints "$OUT/$r"/*/exports "$OUT/$r"/*/tb "$OUT/$r"/*/export
+done
