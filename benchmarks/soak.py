@@ -9,7 +9,8 @@ For each robot, β and policy, `--envs` auto-resetting envs (`train.wrappers.wra
 total, in jitted chunks of `--chunk` steps. Policies: `base` (zero residual: the base controller
 alone), `oracle` (the residual τ* − τ_b, i.e. the oracle's torque) and, with `--learned ROBOT=DIR`,
 the mean action of an exported residual policy (`train.export`, a `train.run` folder or its
-`export/`). Base and oracle share one compiled chunk (the residual is scaled by a traced weight).
+`export/`). The policies share one compiled chunk per robot (traced weights choose the action),
+and so do the levels (β is traced into the reset; the auto-reset's episodes keep it).
 
 Counted per row (shares are of control steps unless named):
   - non-finite states (the env's `nonfinite` metric: qpos or qvel not finite after the physics),
@@ -51,21 +52,23 @@ def _finite(tree) -> jax.Array:
 
 
 def make_chunk(batched, chunk: int, dcm_limit: float, policy_fn=None):
-  """`(state, carry, weight) -> (state, carry, counts)` over `chunk` steps of `batched`.
+  """`(state, carry, (w_oracle, w_learned)) -> (state, carry, counts)` over `chunk` steps.
 
-  Without `policy_fn` the action is `weight * (τ* − τ_b)` (0: base, 1: oracle); with it, the
-  learned mean action from `(carry, obs) -> (carry, action)` for one env. `dcm_limit` (m) is the
-  env's termination threshold on ‖e_ξ‖, which tells a DCM termination from a fall.
+  The action is `w_oracle * (τ* − τ_b)` (0: the base controller alone, 1: the oracle's torque),
+  or with `w_learned > 0` the learned mean action of `policy_fn` (`(carry, obs) -> (carry,
+  action)` for one env), which then runs in every row, so that one program serves all three.
+  `dcm_limit` (m) is the env's termination threshold on ‖e_ξ‖, which tells a DCM termination
+  from a fall.
   """
   limit = float(dcm_limit)
 
   def step(c, _):
-    state, carry, weight = c
-    if policy_fn is None:
-      action = weight * (state.info["oracle_torque"] - state.info["base_torque"])
-      new_carry = carry
-    else:
-      new_carry, action = jax.vmap(policy_fn)(carry, state.obs["state"])
+    state, carry, (w_oracle, w_learned) = c
+    action = w_oracle * (state.info["oracle_torque"] - state.info["base_torque"])
+    new_carry = carry
+    if policy_fn is not None:
+      new_carry, learned = jax.vmap(policy_fn)(carry, state.obs["state"])
+      action = jnp.where(w_learned > 0, learned, action)
     bad_action = ~_finite(action)
     nxt = batched.step(state, action)
     m = nxt.metrics
@@ -93,7 +96,7 @@ def make_chunk(batched, chunk: int, dcm_limit: float, policy_fn=None):
       new_carry = jax.tree.map(
           lambda z, x: jnp.where(jnp.reshape(done, done.shape + (1,) * (x.ndim - 1)), z, x),
           zero, new_carry)
-    return (nxt, new_carry, weight), jax.tree.map(jnp.sum, counts)
+    return (nxt, new_carry, (w_oracle, w_learned)), jax.tree.map(jnp.sum, counts)
 
   def run(state, carry, weight):
     (state, carry, _), counts = jax.lax.scan(step, (state, carry, weight), None, length=chunk)
@@ -107,54 +110,56 @@ def _memory() -> float:
   return stats.get("bytes_in_use", float("nan")) / 2**20
 
 
-def soak(robot: str, beta: float, policies, learned, steps: int, envs: int, chunk: int, seed=0):
-  """Rows (one per policy) of counts over `steps` control steps at level `beta`."""
-  config = biped.EnvConfig(beta=beta)
+def soak(robot: str, betas, policies, learned, steps: int, envs: int, chunk: int, seed=0):
+  """Rows (one per policy and β) of counts over `steps` control steps at each level of `betas`.
+
+  Every row runs one compiled program: β is traced into the reset (`BipedEnv.reset(rng,
+  beta)`; the auto-reset's episodes keep it) and weights choose the acting policy. With a
+  learned policy for `robot`, its forward pass also runs (unused) in the base and oracle rows.
+  """
+  config = biped.EnvConfig(beta=max(betas))
   env = biped.BipedEnv(robot, config, residual=True)
   batched = wrappers.wrap_for_training(env, config.episode_length)
-  rows = []
   n_chunks = max(1, math.ceil(steps / (envs * chunk)))
-  todo = [(p, None) for p in policies]
+  todo = list(policies) + (["learned"] if robot in learned else [])
+  policy_fn, carry0 = None, jnp.zeros((envs,))
   if robot in learned:
-    todo.append(("learned", learned[robot]))
-  shared = make_chunk(batched, chunk, config.dcm_termination)
+    path = learned[robot]
+    exported = export_lib.load_exported(export_lib.find_export(path))
+    if exported.config.get("robot") not in (None, robot):
+      raise SystemExit(f"error: {path} holds a policy of {exported.config['robot']!r}, "
+                       f"not {robot!r}")
+    if not exported.config.get("residual", True):
+      raise SystemExit(f"error: {path} holds a direct-torque policy; the soak runs residual ones")
+    policy_fn, one = exported.policy_fn, exported.init_carry()
+    carry0 = jax.tree.map(lambda x: jnp.broadcast_to(x, (envs,) + x.shape), one)
+  run = make_chunk(batched, chunk, config.dcm_termination, policy_fn)
   reset = jax.jit(batched.reset)  # jitted, so that its outputs key the chunk's compile as the
                                   # chunk's own outputs do
-  for name, path in todo:
-    if path is None:
-      run, carry, weight = shared, jnp.zeros((envs,)), jnp.float32(name == "oracle")
-    else:
-      exported = export_lib.load_exported(export_lib.find_export(path))
-      if exported.config.get("robot") not in (None, robot):
-        raise SystemExit(f"error: {path} holds a policy of {exported.config['robot']!r}, "
-                         f"not {robot!r}")
-      if not exported.config.get("residual", True):
-        raise SystemExit(f"error: {path} holds a direct-torque policy; the soak runs residual "
-                         "ones")
-      run = make_chunk(batched, chunk, config.dcm_termination, exported.policy_fn)
-      one = exported.init_carry()
-      carry = jax.tree.map(lambda x: jnp.broadcast_to(x, (envs,) + x.shape), one)
-      weight = jnp.float32(0)
-    state = reset(jax.random.split(jax.random.PRNGKey(seed), envs))
-    t0 = time.perf_counter()
-    state, carry, counts = run(state, carry, weight)
-    total = jax.device_get(counts)
-    compile_s = time.perf_counter() - t0
-    mem0 = _memory()
-    t1 = time.perf_counter()
-    for _ in range(n_chunks - 1):
+  for name in todo:
+    weight = (jnp.float32(name == "oracle"), jnp.float32(name == "learned"))
+    for beta in betas:
+      carry = carry0
+      state = reset(jax.random.split(jax.random.PRNGKey(seed), envs), jnp.float32(beta))
+      t0 = time.perf_counter()
       state, carry, counts = run(state, carry, weight)
-      total = jax.tree.map(lambda a, b: a + b, total, jax.device_get(counts))
-    wall = time.perf_counter() - t1
-    mem1 = _memory()
-    total = {k: float(v) for k, v in total.items()}
-    n = total["steps"]
-    rows.append({**total, "robot": robot, "beta": beta, "policy": name, "envs": envs,
-                 "steps": int(n), "compile_s": compile_s,
-                 "steps_per_s": (n - envs * chunk) / wall if n_chunks > 1 else float("nan"),
-                 "mem_start_mib": mem0, "mem_end_mib": mem1})
-    print(_row(rows[-1]), flush=True)
-  return rows
+      total = jax.device_get(counts)
+      compile_s = time.perf_counter() - t0
+      mem0 = _memory()
+      t1 = time.perf_counter()
+      for _ in range(n_chunks - 1):
+        state, carry, counts = run(state, carry, weight)
+        total = jax.tree.map(lambda a, b: a + b, total, jax.device_get(counts))
+      wall = time.perf_counter() - t1
+      mem1 = _memory()
+      total = {k: float(v) for k, v in total.items()}
+      n = total["steps"]
+      row = {**total, "robot": robot, "beta": beta, "policy": name, "envs": envs,
+             "steps": int(n), "compile_s": compile_s,
+             "steps_per_s": (n - envs * chunk) / wall if n_chunks > 1 else float("nan"),
+             "mem_start_mib": mem0, "mem_end_mib": mem1}
+      print(_row(row), flush=True)
+      yield row
 
 
 def _mib(v: float) -> str:
@@ -217,9 +222,9 @@ def main(argv=None) -> int:
   print(HEADER)
   rows = []
   for robot in robots:
-    for beta in betas:
-      rows += soak(robot, beta, policies, learned, args.steps, args.envs, args.chunk, args.seed)
-      if args.out:  # after every (robot, β), so that a run cut short keeps what it measured
+    for row in soak(robot, betas, policies, learned, args.steps, args.envs, args.chunk, args.seed):
+      rows.append(row)
+      if args.out:  # after every row, so that a run cut short keeps what it measured
         with open(args.out, "w") as f:
           f.write(f"Device: {jax.devices()[0].device_kind} · {args.envs} envs\n\n{HEADER}\n")
           f.write("\n".join(_row(r) for r in rows) + "\n")

@@ -2,8 +2,9 @@
 # A trained BOR policy in the soak: for each robot, BOR at train.run's GPU defaults (evaluation
 # success against training time, benchmarks/time_to_success.py), then benchmarks/soak.py on the
 # base controller, the oracle and that policy at β = 1.0 and 1.5 (docs/results.md, "Soak").
-#   OUT=/tmp/out ROBOTS="h1_2 bruce" [STEPS=6000000] [TIMEOUT=300] [SOAK_STEPS=1000000] \
-#     [SOAK_ENVS=4096] bash benchmarks/soak_gpu.sh
+#   OUT=/tmp/out ROBOTS="h1_2 bruce" [STEPS=6000000] [TIMEOUT=300] [EVALS=3] \
+#     [SOAK_STEPS=1000000] [SOAK_ENVS=4096] bash benchmarks/soak_gpu.sh
+# EVALS=0 trains with `python -m train.run` alone (no evaluation, so no evaluator to compile).
 # A robot whose training does not finish within TIMEOUT writes no policy; its soak then runs the
 # base controller and the oracle alone.
 set -u
@@ -16,8 +17,15 @@ nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null
 quiet() { grep -v "Failed to import"; }
 for r in $ROBOTS; do
   echo "== $r"
-  python3 benchmarks/time_to_success.py --robot "$r" --num-timesteps "$STEPS" --num-evals 3 \
-    --timeout "$TIMEOUT" --out "$OUT/$r" --config "defaults:checkpoint_every=1000" 2>&1 | quiet | tail -4
+  if [ "${EVALS:-3}" = 0 ]; then
+    mkdir -p "$OUT/$r"
+    timeout "$TIMEOUT" python3 -m train.run --robot "$r" --num-timesteps "$STEPS" \
+      --out "$OUT/$r/defaults" --overwrite --set checkpoint_every=1000 2>&1 | quiet | tail -3
+  else
+    python3 benchmarks/time_to_success.py --robot "$r" --num-timesteps "$STEPS" \
+      --num-evals "$EVALS" --timeout "$TIMEOUT" --out "$OUT/$r" \
+      --config "defaults:checkpoint_every=1000" 2>&1 | quiet | tail -4
+  fi
   policies=base,oracle; learned=()
   if [ -d "$OUT/$r/defaults/export" ]; then
     cp -r "$OUT/$r/defaults/export" "$OUT/export_$r"

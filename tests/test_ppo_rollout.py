@@ -24,14 +24,17 @@ class ClockEnv:
     o = jnp.stack([t, length, jax.random.normal(key, ())])
     return {"state": o, "privileged_state": o}
 
-  def reset(self, rng):
+  def reset(self, rng, level=None):
+    """`level` (optional, traced): kept in info["level"], as `BipedEnv.reset(rng, beta)` keeps β."""
     k_len, k_obs, rng = jax.random.split(rng, 3)
     length = jax.random.randint(k_len, (), 2, 7).astype(jnp.float32)
     t = jnp.zeros(())
+    info = {"base_torque": length[None], "oracle_torque": length[None] + 1.0, "rng": rng}
+    if level is not None:
+      info["level"] = jnp.asarray(level, jnp.float32)
     return wrappers.State(
         data={"t": t, "length": length}, obs=self._obs(t, length, k_obs), reward=jnp.zeros(()),
-        done=jnp.zeros(()), metrics={"clock": jnp.zeros(())},
-        info={"base_torque": length[None], "oracle_torque": length[None] + 1.0, "rng": rng})
+        done=jnp.zeros(()), metrics={"clock": jnp.zeros(())}, info=info)
 
   def step(self, state, action):
     rng, key = jax.random.split(state.info["rng"])
@@ -79,6 +82,25 @@ def test_wrappers_truncation_and_auto_reset(full_reset):
   # A full reset draws a new episode (new L); otherwise an env replays its first episode.
   distinct = max(len(x) for x in lengths)
   assert distinct > 1 if full_reset else distinct == 1
+
+
+def test_extra_reset_arguments_pass_through_the_wrappers_and_outlive_auto_resets():
+  env = wrappers.wrap_for_training(ClockEnv(), episode_length=4)
+  keys = jax.random.split(jax.random.PRNGKey(0), 6)
+  reset = jax.jit(env.reset)
+  step = jax.jit(env.step)
+  for level in (0.5, 1.5):  # one program serves both levels
+    state = reset(keys, jnp.float32(level))
+    dones = 0.0
+    for _ in range(12):
+      np.testing.assert_array_equal(np.asarray(state.info["level"]), level)
+      state = step(state, jnp.zeros((6, 1)))
+      dones += float(jnp.sum(state.done))
+    assert dones >= 6  # every env restarted at least once, and kept its level
+  assert reset._cache_size() == 1
+  full = wrappers.wrap_for_training(ClockEnv(), episode_length=4, full_reset=True)
+  with pytest.raises(ValueError, match="full_reset=True"):
+    full.reset(keys, 1.0)
 
 
 def _tiny_ppo(**overrides):
@@ -134,6 +156,11 @@ def test_carry_resets_exactly_at_episode_starts_and_stored_carries_align():
                                          r.transitions.episode_start, r.initial_carry)
     logp = networks_lib.gaussian_log_prob(r.transitions.action, mean, log_std)
     np.testing.assert_allclose(logp, r.transitions.behavior_log_prob, rtol=1e-5, atol=1e-5)
+    # A fully unrolled replay (`PPOConfig.replay_unroll`) is the same computation.
+    unrolled = losses.replay_policy(ppo.networks, params, r.transitions.obs["state"],
+                                    r.transitions.episode_start, r.initial_carry, unroll=T)
+    np.testing.assert_allclose(unrolled[0], mean, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(unrolled[1], log_std, rtol=1e-5, atol=1e-6)
   # ... and would not without the resets (so the check above can fail).
   mean, log_std = losses.replay_policy(ppo.networks, params, r2.transitions.obs["state"],
                                        jnp.zeros((T, B)), r2.initial_carry)

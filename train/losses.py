@@ -138,7 +138,8 @@ def total_loss(l_rl: jax.Array, l_sup: jax.Array, w_rl: float, w_sup: float) -> 
 
 
 def replay_policy(networks: networks_lib.PPONetworks, policy_params: Any,
-                  obs: jax.Array, episode_start: jax.Array, initial_carry: Any):
+                  obs: jax.Array, episode_start: jax.Array, initial_carry: Any,
+                  unroll: int = 1):
   """Runs the actor over stored sequences, resetting the carry at episode starts.
 
   Gradients flow through the carry within a sequence (truncated BPTT) and stop at its stored
@@ -150,6 +151,8 @@ def replay_policy(networks: networks_lib.PPONetworks, policy_params: Any,
     obs: [T, B, obs_size] normalized actor observations.
     episode_start: [T, B] carry-reset flags.
     initial_carry: [B, ...] carry fed to step 0.
+    unroll: the scan's unroll factor (`PPOConfig.replay_unroll`); the result does not depend
+      on it.
 
   Returns:
     mean, log_std: [T, B, nu].
@@ -161,7 +164,8 @@ def replay_policy(networks: networks_lib.PPONetworks, policy_params: Any,
     return carry, (mean, log_std)
 
   carry0 = jax.lax.stop_gradient(initial_carry)
-  _, (mean, log_std) = jax.lax.scan(step, carry0, (obs, episode_start))
+  _, (mean, log_std) = jax.lax.scan(step, carry0, (obs, episode_start),
+                                    unroll=min(int(unroll), obs.shape[0]))
   return mean, log_std
 
 
@@ -218,7 +222,7 @@ def compute_loss(params: Dict[str, Any], normalizer: Dict[str, networks_lib.Runn
   obs = networks_lib.normalize(normalizer["state"], data.obs["state"], clip)
 
   mean, log_std = replay_policy(networks, params["policy"], obs, data.episode_start,
-                                rollout.initial_carry)
+                                rollout.initial_carry, getattr(cfg, "replay_unroll", 1))
   log_prob = networks_lib.gaussian_log_prob(data.action, mean, log_std)
   rho = jnp.exp(log_prob - data.behavior_log_prob)
   metrics = {

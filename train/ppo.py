@@ -58,6 +58,9 @@ class PPOConfig:
     num_minibatches: minibatches per epoch; must divide num_envs.
     num_updates_per_batch: epochs over each rollout (with `supervision="phased"`, the epochs of
       the PPO phase).
+    replay_unroll: unroll factor of the `lax.scan` that replays the LSTM actor over a
+      minibatch's sequences (`losses.replay_policy`): the same arithmetic, in fewer loop
+      iterations (each a device-side loop step on a GPU); `unroll_length` unrolls it fully.
     supervision: how eq. 9's two terms are optimized. "joint": every gradient step descends
       w_rl L_rl + w_sup L_sup. "phased": each update first runs `num_updates_per_batch` epochs
       of PPO on w_rl L_rl alone, then `sup_updates_per_batch` epochs of the supervised loss
@@ -116,6 +119,7 @@ class PPOConfig:
   unroll_length: int = 32
   num_minibatches: int = 4
   num_updates_per_batch: int = 4
+  replay_unroll: int = 1
   supervision: str = "joint"
   sup_updates_per_batch: int = 0
   learning_rate: float = 3e-4
@@ -143,7 +147,8 @@ class PPOConfig:
 
   def __post_init__(self):
     for name in ("num_envs", "num_timesteps", "episode_length", "action_repeat", "unroll_length",
-                 "num_minibatches", "num_updates_per_batch", "checkpoint_every",
+                 "num_minibatches", "num_updates_per_batch", "replay_unroll",
+                 "checkpoint_every",
                  "eval_episodes"):
       value = getattr(self, name)
       if isinstance(value, bool) or not isinstance(value, int) or value < 1:

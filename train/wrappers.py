@@ -5,10 +5,14 @@ MuJoCo Playground and name it `data`. These wrappers keep Brax's conventions (th
 `truncation`, `episode_done` and `episode_metrics` info keys) on that `State`. They wrap a single
 env; `VmapWrapper` goes outermost, so every other wrapper sees scalar `done`.
 
-The env contract (see `train.envs`): `reset(rng) -> State`, `step(state, action) -> State`,
+The env contract (see `train.envs`): `reset(rng, *args) -> State`, `step(state, action) -> State`,
 attributes `action_size`, `observation_size` (a dict of shapes) and `action_scale` ((nu,) torque
 limits), and `State.info` holding `base_torque` (nu,), `oracle_torque` (nu,) for the observation in
 `State.obs`.
+
+Extra `reset` arguments (a traced randomization level β, `BipedEnv.reset(rng, beta)`) pass through
+every wrapper to the env, unbatched: one compiled program then serves every level. They apply to
+the first reset; Brax's auto-reset restarts from that state, so its episodes keep them.
 """
 
 from __future__ import annotations
@@ -51,8 +55,8 @@ class Wrapper:
   def __init__(self, env):
     self.env = env
 
-  def reset(self, rng: jax.Array) -> State:
-    return self.env.reset(rng)
+  def reset(self, rng: jax.Array, *args) -> State:
+    return self.env.reset(rng, *args)
 
   def step(self, state: State, action: jax.Array) -> State:
     return self.env.step(state, action)
@@ -85,8 +89,8 @@ class EpisodeWrapper(Wrapper):
     self.episode_length = int(episode_length)
     self.action_repeat = int(action_repeat)
 
-  def reset(self, rng: jax.Array) -> State:
-    state = self.env.reset(rng)
+  def reset(self, rng: jax.Array, *args) -> State:
+    state = self.env.reset(rng, *args)
     zero = jnp.zeros(())
     info = dict(state.info)
     info["steps"] = zero
@@ -141,9 +145,12 @@ class AutoResetWrapper(Wrapper):
     super().__init__(env)
     self.full_reset = bool(full_reset)
 
-  def reset(self, rng: jax.Array) -> State:
+  def reset(self, rng: jax.Array, *args) -> State:
+    if args and self.full_reset:
+      raise ValueError("AutoResetWrapper(full_reset=True) draws every episode's reset anew and "
+                       "takes no extra reset arguments")
     rng, reset_rng = jax.random.split(rng)
-    state = self.env.reset(rng)
+    state = self.env.reset(rng, *args)
     info = dict(state.info)
     if self.full_reset:
       info["reset_rng"] = reset_rng
@@ -180,10 +187,10 @@ class VmapWrapper(Wrapper):
     super().__init__(env)
     self.batch_size = batch_size
 
-  def reset(self, rng: jax.Array) -> State:
+  def reset(self, rng: jax.Array, *args) -> State:
     if self.batch_size is not None:
       rng = jax.random.split(rng, self.batch_size)
-    return jax.vmap(self.env.reset)(rng)
+    return jax.vmap(self.env.reset, in_axes=(0,) + (None,) * len(args))(rng, *args)
 
   def step(self, state: State, action: jax.Array) -> State:
     return jax.vmap(self.env.step)(state, action)
@@ -193,7 +200,8 @@ def wrap_for_training(env, episode_length: int, action_repeat: int = 1,
                       full_reset: bool = False) -> VmapWrapper:
   """`VmapWrapper(AutoResetWrapper(EpisodeWrapper(env)))`, Brax's training stack.
 
-  `reset` of the result takes keys of shape (B, 2) and returns a batch of B states.
+  `reset` of the result takes keys of shape (B, 2) (and any extra reset arguments, shared by the
+  batch) and returns a batch of B states.
   """
   env = EpisodeWrapper(env, episode_length, action_repeat)
   env = AutoResetWrapper(env, full_reset=full_reset)
