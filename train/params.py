@@ -36,11 +36,13 @@ BIPED = {
 # At 8192 envs on one H100 that reached 94.5% success after 75 s of training (6.0 M steps) with
 # PPO's clip fraction at 0.10-0.20 and KL at 0.008-0.014, where the joint loss at 8 epochs (the
 # earlier default) kept the clip fraction at 0.96-0.99 and the KL at 7-18, and reached 80% at 109 s
-# at best (9.8 M steps).
+# at best (9.8 M steps). The LSTM replay of those 192 Adam steps is unrolled (`replay_unroll`):
+# the same arithmetic, and the update at 8192 envs takes 358 ms instead of 808 ms on one H200
+# (docs/results.md, "BOR at 8192 envs on one GPU").
 SMALL_BATCH = {"unroll_length": 32, "num_minibatches": 4, "num_updates_per_batch": 16,
                "learning_rate": 5e-4}
 LARGE_BATCH = {"unroll_length": 16, "num_minibatches": 16, "supervision": "phased",
-               "num_updates_per_batch": 4, "sup_updates_per_batch": 8,
+               "num_updates_per_batch": 4, "sup_updates_per_batch": 8, "replay_unroll": 16,
                "learning_rate_schedule": "adaptive", "learning_rate": 1e-5,
                "min_learning_rate": 1e-7, "sup_learning_rate": 5e-4}
 LARGE_BATCH_FROM = 2048
