@@ -31,12 +31,18 @@ from train import run as run_lib
 from train import trainer
 
 
-def bench(robot: str, num_envs: int, updates: int, method: str,
-          overrides: Dict[str, Any]) -> Dict[str, float]:
+def make_training(robot: str, num_envs: int, method: str, overrides: Dict[str, Any]):
+  """(cfg, env, ppo, ts): `train.run`'s config for this batch with `overrides`, its env, `PPO`
+  and first training state."""
   cfg = run_lib.default_config(robot, method, {"num_envs": num_envs, **overrides})
   env = envs.make(cfg.robot, cfg.env, residual=cfg.residual)
   ppo = ppo_lib.make_ppo(env, cfg)
-  ts = ppo.init(jax.random.PRNGKey(cfg.seed))
+  return cfg, env, ppo, ppo.init(jax.random.PRNGKey(cfg.seed))
+
+
+def bench(robot: str, num_envs: int, updates: int, method: str,
+          overrides: Dict[str, Any]) -> Dict[str, float]:
+  cfg, env, ppo, ts = make_training(robot, num_envs, method, overrides)
   rs = ppo.reset(jax.random.PRNGKey(cfg.seed + 1))
   zeros = jnp.zeros((num_envs, env.action_size))
 

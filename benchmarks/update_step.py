@@ -27,8 +27,8 @@ import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from train import config as config_lib  # pylint: disable=g-import-not-at-top
-from train import envs
+import train_throughput  # pylint: disable=g-import-not-at-top  (beside this script)
+from train import config as config_lib
 from train import ppo as ppo_lib
 from train import run as run_lib
 
@@ -57,10 +57,7 @@ def synthetic_rollout(ppo: ppo_lib.PPO, ts: ppo_lib.TrainingState, key: jax.Arra
 
 def bench(robot: str, num_envs: int, updates: int, method: str,
           overrides: Dict[str, Any]) -> Dict[str, Any]:
-  cfg = run_lib.default_config(robot, method, {"num_envs": num_envs, **overrides})
-  env = envs.make(cfg.robot, cfg.env, residual=cfg.residual)
-  ppo = ppo_lib.make_ppo(env, cfg)
-  ts = ppo.init(jax.random.PRNGKey(cfg.seed))
+  cfg, _, ppo, ts = train_throughput.make_training(robot, num_envs, method, overrides)
   rollout, stats = synthetic_rollout(ppo, ts, jax.random.PRNGKey(cfg.seed + 1))
   t0 = time.perf_counter()
   update = ppo.update_step.lower(ts, rollout, stats).compile()
@@ -76,8 +73,7 @@ def bench(robot: str, num_envs: int, updates: int, method: str,
   return {"num_envs": num_envs, "unroll": cfg.unroll_length, "minibatches": cfg.num_minibatches,
           "phases": " + ".join(f"{n} {p}" for p, n in cfg.phases), "adam_steps": adam_steps,
           "replay_unroll": cfg.replay_unroll, "update_ms": 1e3 * update_s,
-          "ms_per_adam_step": 1e3 * update_s / adam_steps, "compile_s": compile_s,
-          "finite": bool(jnp.isfinite(metrics["loss/total"]))}
+          "ms_per_adam_step": 1e3 * update_s / adam_steps, "compile_s": compile_s}
 
 
 def parse_variants(items: List[str]) -> List[Tuple[str, Dict[str, Any]]]:

@@ -207,7 +207,7 @@ def compute_loss(params: Dict[str, Any], normalizer: Dict[str, networks_lib.Runn
     rollout: `Rollout` with [T, B_mb] transitions.
     networks: the actor/critic.
     cfg: a `PPOConfig` (reads w_rl, w_sup, clipping_epsilon, entropy_cost, value_cost,
-      normalize_advantage).
+      normalize_advantage, replay_unroll).
     phase: "joint": w_rl L_rl + w_sup L_sup (eq. 9); "rl": w_rl L_rl, PPO's clipped surrogate,
       value loss and entropy bonus; "sup": w_sup L_sup (eq. 8), the actor alone.
 
@@ -222,7 +222,7 @@ def compute_loss(params: Dict[str, Any], normalizer: Dict[str, networks_lib.Runn
   obs = networks_lib.normalize(normalizer["state"], data.obs["state"], clip)
 
   mean, log_std = replay_policy(networks, params["policy"], obs, data.episode_start,
-                                rollout.initial_carry, getattr(cfg, "replay_unroll", 1))
+                                rollout.initial_carry, cfg.replay_unroll)
   log_prob = networks_lib.gaussian_log_prob(data.action, mean, log_std)
   rho = jnp.exp(log_prob - data.behavior_log_prob)
   metrics = {
