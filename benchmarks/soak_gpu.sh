@@ -3,8 +3,10 @@
 # success against training time, benchmarks/time_to_success.py), then benchmarks/soak.py on the
 # base controller, the oracle and that policy at β = 1.0 and 1.5 (docs/results.md, "Soak").
 #   OUT=/tmp/out ROBOTS="h1_2 bruce" [STEPS=6000000] [TIMEOUT=300] [EVALS=3] \
-#     [SOAK_STEPS=1000000] [SOAK_ENVS=4096] bash benchmarks/soak_gpu.sh
-# EVALS=0 trains with `python -m train.run` alone (no evaluation, so no evaluator to compile).
+#     [SOAK_STEPS=1000000] [SOAK_ENVS=4096] [PARALLEL=1] bash benchmarks/soak_gpu.sh
+# EVALS=0 trains with `python -m train.run` alone (no evaluation, so no evaluator to compile);
+# with PARALLEL=1 too, the robots' trainings run side by side on the one GPU (each with its share
+# of device memory, so their compiles overlap), and then the soaks one after another, alone.
 # A robot whose training does not finish within TIMEOUT writes no policy; its soak then runs the
 # base controller and the oracle alone.
 set -u
@@ -15,12 +17,26 @@ TIMEOUT=${TIMEOUT:-300}
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null
 quiet() { grep -v "Failed to import"; }
+train_only() {  # ROBOT: BOR at train.run's defaults, no evaluation
+  mkdir -p "$OUT/$1"
+  timeout "$TIMEOUT" python3 -m train.run --robot "$1" --num-timesteps "$STEPS" \
+    --out "$OUT/$1/defaults" --overwrite --set checkpoint_every=1000 2>&1 | quiet | tail -3
+}
+if [ "${EVALS:-3}" = 0 ] && [ "${PARALLEL:-0}" = 1 ]; then
+  n=$(echo $ROBOTS | wc -w)
+  for r in $ROBOTS; do
+    (XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $n, 3))") train_only "$r" \
+      > "$OUT/train_$r.log" 2>&1) &
+  done
+  wait
+  for r in $ROBOTS; do echo "== $r training"; cat "$OUT/train_$r.log"; done
+fi
 for r in $ROBOTS; do
   echo "== $r"
-  if [ "${EVALS:-3}" = 0 ]; then
-    mkdir -p "$OUT/$r"
-    timeout "$TIMEOUT" python3 -m train.run --robot "$r" --num-timesteps "$STEPS" \
-      --out "$OUT/$r/defaults" --overwrite --set checkpoint_every=1000 2>&1 | quiet | tail -3
+  if [ "${EVALS:-3}" = 0 ] && [ "${PARALLEL:-0}" = 1 ]; then
+    :  # trained above
+  elif [ "${EVALS:-3}" = 0 ]; then
+    train_only "$r"
   else
     python3 benchmarks/time_to_success.py --robot "$r" --num-timesteps "$STEPS" \
       --num-evals "$EVALS" --timeout "$TIMEOUT" --out "$OUT/$r" \
