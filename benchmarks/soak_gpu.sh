@@ -7,6 +7,8 @@
 # EVALS=0 trains with `python -m train.run` alone (no evaluation, so no evaluator to compile);
 # with PARALLEL=1 too, the robots' trainings run side by side on the one GPU (each with its share
 # of device memory, so their compiles overlap), and then the soaks one after another, alone.
+# TRAIN_EVALS=1 has such a training evaluate its final policy (the paper's protocol, train.run's
+# defaults); the evaluator compiles in the background while it trains.
 # A robot whose training does not finish within TIMEOUT writes no policy; its soak then runs the
 # base controller and the oracle alone.
 set -u
@@ -20,7 +22,8 @@ quiet() { grep -v "Failed to import"; }
 train_only() {  # ROBOT: BOR at train.run's defaults, no evaluation
   mkdir -p "$OUT/$1"
   timeout "$TIMEOUT" python3 -m train.run --robot "$1" --num-timesteps "$STEPS" \
-    --out "$OUT/$1/defaults" --overwrite --set checkpoint_every=1000 2>&1 | quiet | tail -3
+    --out "$OUT/$1/defaults" --overwrite --set checkpoint_every=1000 \
+    --set num_evals="${TRAIN_EVALS:-0}" 2>&1 | quiet | tail -3
 }
 if [ "${EVALS:-3}" = 0 ] && [ "${PARALLEL:-0}" = 1 ]; then
   n=$(echo $ROBOTS | wc -w)
