@@ -1,6 +1,7 @@
 """train.traces: a kept program computes what tracing does, and another key, other shapes or a
 damaged file give a fresh trace, never a wrong program."""
 
+import dataclasses
 import logging
 import pickle
 import typing
@@ -125,6 +126,23 @@ def test_the_fingerprint_follows_config_and_robot():
   assert kangaroo != traces.robot_digest(Env(robots.load("bruce")))
 
 
+def test_the_run_key_leaves_out_only_the_host_loops_fields(monkeypatch, tmp_path):
+  monkeypatch.setattr(traces, "folder", lambda: str(tmp_path))
+
+  class Env(typing.NamedTuple):
+    robot: typing.Any
+
+  cfg = ppo_lib.config_to_dict(ppo_lib.make_config("bor", num_envs=4))
+  key = traces.run_key(cfg, Env(None))
+  for name, value in [("seed", 7), ("num_timesteps", 10**9), ("num_evals", 3),
+                      ("checkpoint_every", 5), ("keep_checkpoints", 1)]:
+    assert name in cfg
+    assert traces.run_key({**cfg, name: value}, Env(None)) == key, name
+  for name, value in [("num_envs", 8), ("unroll_length", 7), ("learning_rate", 1e-3),
+                      ("eval_length", 11), ("w_sup", 1.0)]:
+    assert traces.run_key({**cfg, name: value}, Env(None)) != key, name
+
+
 def test_a_second_training_run_loads_every_program_and_trains_the_same(tmp_path, monkeypatch):
   monkeypatch.setattr(traces, "folder", lambda: str(tmp_path))
   loaded = []
@@ -159,3 +177,12 @@ def test_a_second_training_run_loads_every_program_and_trains_the_same(tmp_path,
   assert evals(first) == evals(second) and sorted(evals(first)) == [0, 64]
   jax.tree.map(np.testing.assert_array_equal, first.training_state.params,
                second.training_state.params)
+  # Another seed and a longer run load the same programs, and train as a run that traces.
+  other = dataclasses.replace(cfg, seed=1, num_timesteps=2 * cfg.num_timesteps)
+  loaded.clear()
+  third = trainer.train(env, other)
+  assert sorted(loaded) == [(n, True) for n in names]
+  monkeypatch.setattr(traces, "folder", lambda: None)
+  traced = trainer.train(env, other)
+  assert losses(third) == losses(traced) and len(losses(third)) == 4
+  assert losses(third)[32] != losses(first)[32]  # the seed reached the run

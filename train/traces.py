@@ -9,7 +9,8 @@ with the same fingerprint loads it and compiles it, which the persistent cache t
 
 The fingerprint (`fingerprint`) covers what the traced program depends on: the source of this
 project's packages, the versions of JAX, jaxlib, MuJoCo and MJX, the backend and device kind,
-JAX's precision flags, the run's config, the robot (its compiled MuJoCo model and its metadata),
+JAX's precision flags, the run's config (but the fields that only the host's loop reads,
+`HOST_ONLY`), the robot (its compiled MuJoCo model and its metadata),
 and the arguments' tree and shapes. Anything that cannot be exported, saved or loaded falls back
 to tracing as usual, logged once per program. `--compile-cache off` (no persistent cache) or
 `MJX_DCM_KEEP_TRACES=0` keeps none.
@@ -79,11 +80,19 @@ def robot_digest(env) -> str:
   return hashlib.sha256(pickle.dumps(robot)).hexdigest()
 
 
+# Config fields that only the host's loop reads (when to stop, evaluate and checkpoint, and the
+# seed of the PRNG keys, which every program takes as an argument): runs that differ in these
+# alone (another seed, a longer run) share their traced programs.
+HOST_ONLY = ("seed", "num_timesteps", "num_evals", "checkpoint_every", "keep_checkpoints")
+
+
 def run_key(config: Any, env) -> Optional[str]:
-  """`fingerprint` of a run with `config` (a dict) on `env`; None (keep no programs) while
-  `folder` is None or the robot cannot be fingerprinted (logged)."""
+  """`fingerprint` of a run with `config` (a dict; its `HOST_ONLY` fields left out) on `env`;
+  None (keep no programs) while `folder` is None or the robot cannot be fingerprinted
+  (logged)."""
   if folder() is None:
     return None
+  config = {k: v for k, v in config.items() if k not in HOST_ONLY}
   try:
     return fingerprint(config, robot_digest(env))
   except Exception as e:  # pylint: disable=broad-except  (trace as usual)
