@@ -33,12 +33,12 @@ BIPED = {
 # success after 3M steps at 512 envs. From 2048 envs on, 16-step sequences in 16 minibatches, and
 # the update in two phases (`supervision="phased"`): 4 PPO epochs on w_rl L_rl at rsl_rl's adaptive
 # step size (KL 0.01, from 1e-5, floor 1e-7), then 8 supervised epochs on w_sup L_sup at 5e-4.
-# At 8192 envs on one H100 that reached 94.5% success after 75 s of training (6.0 M steps) with
-# PPO's clip fraction at 0.10-0.20 and KL at 0.008-0.014, where the joint loss at 8 epochs (the
-# earlier default) kept the clip fraction at 0.96-0.99 and the KL at 7-18, and reached 80% at 109 s
-# at best (9.8 M steps). The LSTM replay of those 192 Adam steps is unrolled (`replay_unroll`):
-# the same arithmetic, and the update at 8192 envs takes 358 ms instead of 808 ms on one H200
-# (docs/results.md, "BOR at 8192 envs on one GPU").
+# At 8192 envs on one H100 that keeps PPO's clip fraction at 0.10-0.20 and KL near 0.01, where the
+# joint loss at 8 epochs (the earlier default) kept the clip fraction at 0.96-0.99 and the KL at
+# 7-18. The LSTM replay of those 192 Adam steps is unrolled (`replay_unroll`): the same
+# arithmetic, and the update at 8192 envs takes 358 ms instead of 808 ms on one H200. At 110,139
+# training steps/s on one H100, seed 0 reached 96.9% success after 55 s of training (6.0 M steps)
+# and seed 1 81.2% at 43 s, then 16.4% at 61 s (docs/results.md, "BOR at 8192 envs on one GPU").
 SMALL_BATCH = {"unroll_length": 32, "num_minibatches": 4, "num_updates_per_batch": 16,
                "learning_rate": 5e-4}
 LARGE_BATCH = {"unroll_length": 16, "num_minibatches": 16, "supervision": "phased",
