@@ -99,16 +99,34 @@ def test_the_folder_follows_the_compilation_cache_and_the_switch(monkeypatch, tm
     jax.config.update("jax_compilation_cache_dir", before[1])
 
 
-def test_a_robot_that_does_not_pickle_keeps_no_programs(monkeypatch, tmp_path, caplog):
+def test_an_env_that_cannot_be_fingerprinted_keeps_no_programs(monkeypatch, tmp_path, caplog):
   monkeypatch.setattr(traces, "folder", lambda: str(tmp_path))
 
   class Env(typing.NamedTuple):
     robot: typing.Any
+    config: typing.Any = None
+
+  class Bare:  # no config: two of them could be built differently
+    robot = None
 
   with caplog.at_level(logging.WARNING, logger="train.traces"):
     assert traces.run_key({"num_envs": 4}, Env(lambda: None)) is None
-  assert "not kept" in caplog.text
-  assert traces.run_key({"num_envs": 4}, Env(None)) == traces.fingerprint({"num_envs": 4}, "")
+    assert traces.run_key({"num_envs": 4}, Bare()) is None
+  assert caplog.text.count("not kept") == 2
+  assert traces.run_key({"num_envs": 4}, Env(None)) == traces.fingerprint(
+      {"num_envs": 4}, traces.env_digest(Env(None)))
+
+
+def test_the_key_follows_the_envs_own_config(monkeypatch, tmp_path):
+  from train.envs import point_mass  # pylint: disable=import-outside-toplevel
+  monkeypatch.setattr(traces, "folder", lambda: str(tmp_path))
+  cfg = {"num_envs": 4}
+  make = lambda **kw: point_mass.PointMassOracle(point_mass.PointMassConfig(**kw), residual=True)
+  key = traces.run_key(cfg, make())
+  assert key == traces.run_key(cfg, make())
+  assert key != traces.run_key(cfg, make(oracle_bias=1.0))  # built from another config
+  assert key != traces.run_key(cfg, point_mass.PointMassOracle(point_mass.PointMassConfig(),
+                                                               residual=False))
 
 
 def test_the_fingerprint_follows_config_and_robot():
@@ -131,6 +149,7 @@ def test_the_run_key_leaves_out_only_the_host_loops_fields(monkeypatch, tmp_path
 
   class Env(typing.NamedTuple):
     robot: typing.Any
+    config: typing.Any = None
 
   cfg = ppo_lib.config_to_dict(ppo_lib.make_config("bor", num_envs=4))
   key = traces.run_key(cfg, Env(None))

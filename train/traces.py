@@ -10,7 +10,8 @@ with the same fingerprint loads it and compiles it, which the persistent cache t
 The fingerprint (`fingerprint`) covers what the traced program depends on: the source of this
 project's packages, the versions of JAX, jaxlib, MuJoCo and MJX, the backend and device kind,
 JAX's precision flags, the run's config (but the fields that only the host's loop reads,
-`HOST_ONLY`), the robot (its compiled MuJoCo model and its metadata),
+`HOST_ONLY`), the env's class and its own config, the robot (its compiled MuJoCo model and its
+metadata),
 and the arguments' tree and shapes. Anything that cannot be exported, saved or loaded falls back
 to tracing as usual, logged once per program. `--compile-cache off` (no persistent cache) or
 `MJX_DCM_KEEP_TRACES=0` keeps none.
@@ -80,6 +81,23 @@ def robot_digest(env) -> str:
   return hashlib.sha256(pickle.dumps(robot)).hexdigest()
 
 
+def env_digest(env) -> str:
+  """SHA-256 of what the env's programs are built from beside the run's config: the env's class
+  (and its wrapper's), its `config` and `residual`, and its robot (`robot_digest`).
+
+  Raises:
+    ValueError: the env has no `config`, so that two differently built envs of one class could
+      not be told apart (`run_key` then keeps none).
+    pickle.PicklingError, TypeError, ...: the config or the robot does not pickle (likewise).
+  """
+  inner = getattr(env, "unwrapped", env)
+  if not hasattr(inner, "config"):
+    raise ValueError(f"{type(inner).__name__} has no config")
+  parts = (type(env).__module__, type(env).__qualname__, type(inner).__module__,
+           type(inner).__qualname__, inner.config, getattr(inner, "residual", None))
+  return hashlib.sha256(pickle.dumps(parts) + robot_digest(env).encode()).hexdigest()
+
+
 # Config fields that only the host's loop reads (when to stop, evaluate and checkpoint, and the
 # seed of the PRNG keys, which every program takes as an argument): runs that differ in these
 # alone (another seed, a longer run) share their traced programs.
@@ -87,16 +105,16 @@ HOST_ONLY = ("seed", "num_timesteps", "num_evals", "checkpoint_every", "keep_che
 
 
 def run_key(config: Any, env) -> Optional[str]:
-  """`fingerprint` of a run with `config` (a dict; its `HOST_ONLY` fields left out) on `env`;
-  None (keep no programs) while `folder` is None or the robot cannot be fingerprinted
-  (logged)."""
+  """`fingerprint` of a run with `config` (a dict; its `HOST_ONLY` fields left out) on `env`
+  (`env_digest`); None (keep no programs) while `folder` is None or the env cannot be
+  fingerprinted (logged)."""
   if folder() is None:
     return None
   config = {k: v for k, v in config.items() if k not in HOST_ONLY}
   try:
-    return fingerprint(config, robot_digest(env))
+    return fingerprint(config, env_digest(env))
   except Exception as e:  # pylint: disable=broad-except  (trace as usual)
-    log.warning("traced programs are not kept for this robot (%s)", type(e).__name__)
+    log.warning("traced programs are not kept for this env (%s: %s)", type(e).__name__, e)
     return None
 
 
