@@ -5,9 +5,10 @@
 
 For each implementation and batch, the env's physics of one control step (5 substeps of
 `mjx.step`, `train.envs.biped.SUBSTEPS`) runs `--steps` control steps in one jitted scan, from the
-robot's home pose (each env's joints offset by up to 0.02 rad) with the actuators holding the home
-pose's gravity torque (open loop: the robot may fall), on the nominal model and on every env's own Table I model (β = 1, the
-env's randomized fields: masses, inertias, joint friction and damping, floor friction). It prints
+robot's home pose (each env's joints offset by up to 0.02 rad) with the actuators holding the
+home pose's gravity torque (open loop: the robot may fall), on the nominal model and on every
+env's own Table I model (β = 1, the env's randomized fields: masses, inertias, joint friction and
+damping, floor friction). It prints
 control steps/s (the second call: steady state), the first call's time (compile included) and,
 for Warp, the largest |qpos| difference from the JAX implementation after the first control step
 and after the last.
@@ -78,8 +79,6 @@ def run(env, impl: str, batch: int, steps: int, randomized: bool):
   qpos = np.tile(np.asarray(env.home_qpos), (batch, 1))
   qpos[:, 7:] += rng.uniform(-0.02, 0.02, (batch, mj.nq - 7))
   ctrl = home_torque(mj, np.asarray(env.home_qpos))
-  params = jax.vmap(lambda k: randomize.sample_params(env.mjx_model, k, env.randomization))(
-      jax.random.split(jax.random.PRNGKey(1), batch))
   if impl == "jax":
     model = env.mjx_model
     template = mjx.make_data(model)
@@ -90,10 +89,11 @@ def run(env, impl: str, batch: int, steps: int, randomized: bool):
     template = mjx.make_data(mj, impl="warp", naconmax=int(ref._impl.ncon) * batch,
                              njmax=max(int(ref._impl.nefc), 1))
   model_axes = None
-  if randomized:
+  if randomized:  # the same draws for both implementations, from the nominal JAX model
+    params = jax.vmap(lambda k: randomize.sample_params(env.mjx_model, k, env.randomization))(
+        jax.random.split(jax.random.PRNGKey(1), batch))
     model = randomize.apply_params(model, params)
-    model_axes = jax.tree.map(lambda _: None, model).replace(
-        body_mass=0, body_inertia=0, dof_frictionloss=0, dof_damping=0, pair_friction=0)
+    model_axes = randomize.model_in_axes(model)
   data = jax.vmap(lambda q: template.replace(qpos=q, ctrl=jnp.asarray(ctrl, jnp.float32)))(
       jnp.asarray(qpos, jnp.float32))
   f = jax.jit(lambda m, d: rollout(m, d, steps, model_axes))

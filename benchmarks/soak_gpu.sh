@@ -25,7 +25,9 @@ train_only() {  # ROBOT: BOR at train.run's defaults, no evaluation
     --out "$OUT/$1/defaults" --overwrite --set checkpoint_every=1000 \
     --set num_evals="${TRAIN_EVALS:-0}" 2>&1 | quiet | tail -3
 }
-if [ "${EVALS:-3}" = 0 ] && [ "${PARALLEL:-0}" = 1 ]; then
+parallel=0
+if [ "${EVALS:-3}" = 0 ] && [ "${PARALLEL:-0}" = 1 ]; then parallel=1; fi
+if [ "$parallel" = 1 ]; then
   n=$(echo $ROBOTS | wc -w)
   for r in $ROBOTS; do
     (XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $n, 3))") train_only "$r" \
@@ -36,10 +38,8 @@ if [ "${EVALS:-3}" = 0 ] && [ "${PARALLEL:-0}" = 1 ]; then
 fi
 for r in $ROBOTS; do
   echo "== $r"
-  if [ "${EVALS:-3}" = 0 ] && [ "${PARALLEL:-0}" = 1 ]; then
-    :  # trained above
-  elif [ "${EVALS:-3}" = 0 ]; then
-    train_only "$r"
+  if [ "${EVALS:-3}" = 0 ]; then
+    [ "$parallel" = 1 ] || train_only "$r"  # PARALLEL=1: trained above
   else
     python3 benchmarks/time_to_success.py --robot "$r" --num-timesteps "$STEPS" \
       --num-evals "$EVALS" --timeout "$TIMEOUT" --out "$OUT/$r" \

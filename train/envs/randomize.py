@@ -139,11 +139,14 @@ def domain_randomize(model: mjx.Model, rng: jax.Array, cfg: Randomization = Rand
     return sample_params(model, key, cfg)
 
   p = rand(rng)
-  batched = apply_params(model, p)
-  in_axes = jax.tree.map(lambda _: None, model)
-  in_axes = in_axes.replace(body_mass=0, body_inertia=0, dof_frictionloss=0, dof_damping=0,
-                            pair_friction=0)
-  return batched, in_axes
+  return apply_params(model, p), model_in_axes(model)
+
+
+def model_in_axes(model: mjx.Model) -> mjx.Model:
+  """`jax.vmap` in_axes of a model whose `ModelParams` fields are batched (axis 0), the rest
+  shared."""
+  return jax.tree.map(lambda _: None, model).replace(
+      **{name: 0 for name in ModelParams._fields})
 
 
 def sample_step(rng: jax.Array, cfg: Randomization, beta: Optional[jax.Array] = None):
