@@ -238,6 +238,35 @@ def test_phases_follow_the_weights_and_unknown_supervision_is_a_config_error():
     ppo_lib.make_config("bor", sup_updates_per_batch=-1)
 
 
+def test_supervised_step_decays_as_inverse_time():
+  """`sup_decay_steps`: after t env steps the supervised phase's Adam step is
+  lr / (1 + t / sup_decay_steps), in the parameters' change itself and in the logged step size."""
+  env = envs.make("point_mass_oracle", residual=True)
+  common = dict(supervision="phased", w_rl=0.0, num_envs=4, unroll_length=8, num_minibatches=1,
+                sup_updates_per_batch=1, episode_length=20, sup_learning_rate=1e-3, **TINY)
+  moves = {}
+  for decay in (0, 1000):
+    ppo = ppo_lib.make_ppo(env, ppo_lib.make_config("bor", sup_decay_steps=decay, **common))
+    ts = ppo.init(jax.random.PRNGKey(0)).replace(env_steps=jnp.asarray(3000, jnp.int32))
+    ts = ppo.place(ts)
+    rollout, _, stats = ppo.rollout_step(ts, ppo.reset(jax.random.PRNGKey(1)))
+    new, metrics = ppo.update_step(ts, rollout, stats)
+    moves[decay] = jax.tree.map(lambda a, b: np.asarray(a - b), new.params["policy"],
+                                ts.params["policy"])
+    if decay:
+      np.testing.assert_allclose(float(metrics["optimizer/sup_learning_rate"]), 1e-3 / 4,
+                                 rtol=1e-6)
+    else:
+      assert "optimizer/sup_learning_rate" not in metrics
+  # One Adam step from the same state: the decayed step is a quarter of the fixed one.
+  fixed, decayed = (np.concatenate([x.ravel() for x in jax.tree.leaves(moves[d])])
+                    for d in (0, 1000))
+  assert np.abs(fixed).max() > 1e-4
+  np.testing.assert_allclose(decayed, fixed / 4, rtol=1e-3, atol=1e-8)
+  with pytest.raises(config_lib.ConfigError, match="sup_decay_steps must be an integer"):
+    ppo_lib.make_config("bor", sup_decay_steps=-5)
+
+
 def test_unknown_learning_rate_schedule_is_a_config_error():
   with pytest.raises(config_lib.ConfigError, match="learning_rate_schedule must be one of"):
     ppo_lib.make_config("bor", learning_rate_schedule="cosine")

@@ -73,8 +73,14 @@ class PPOConfig:
       only with `supervision="phased"`.
     learning_rate: Adam step size (the initial one with the adaptive schedule); with
       `supervision="phased"`, the PPO phase's.
-    sup_learning_rate: the supervised phase's fixed Adam step size (0: `learning_rate`); read
-      only with `supervision="phased"`.
+    sup_learning_rate: the supervised phase's Adam step size (0: `learning_rate`); read only
+      with `supervision="phased"`.
+    sup_decay_steps: inverse-time decay of the supervised phase's step size, as in
+      stochastic approximation: after t env steps it is `sup_learning_rate / (1 + t /
+      sup_decay_steps)` (half at `sup_decay_steps`, a third at twice that); 0 keeps it fixed.
+      The oracle's torque is not a function of the policy's noisy observations, so a fixed
+      step keeps moving the mean by the noise of each rollout's fit; read only with
+      `supervision="phased"`.
     learning_rate_schedule: "fixed", or "adaptive" (rsl_rl's): before every gradient step the
       step size is divided by 1.5 when the minibatch's KL to the behaviour policy exceeds
       2 x `desired_kl` and multiplied by 1.5 when it is under half of it, within
@@ -125,6 +131,7 @@ class PPOConfig:
   learning_rate: float = 3e-4
   learning_rate_schedule: str = "fixed"
   sup_learning_rate: float = 0.0
+  sup_decay_steps: int = 0
   min_learning_rate: float = 1e-5
   desired_kl: float = 0.01
   max_grad_norm: float = 1.0
@@ -153,7 +160,8 @@ class PPOConfig:
       value = getattr(self, name)
       if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ValueError(f"PPOConfig.{name} must be an integer >= 1, got {value!r}")
-    for name in ("num_evals", "eval_length", "keep_checkpoints", "sup_updates_per_batch"):
+    for name in ("num_evals", "eval_length", "keep_checkpoints", "sup_updates_per_batch",
+                 "sup_decay_steps"):
       value = getattr(self, name)
       if isinstance(value, bool) or not isinstance(value, int) or value < 0:
         raise ValueError(f"PPOConfig.{name} must be an integer >= 0, got {value!r}")
@@ -473,7 +481,7 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
 
   grad_fn = jax.value_and_grad(losses.compute_loss, has_aux=True)
 
-  def sgd_step(carry, minibatch: losses.Rollout, phase: str = "joint"):
+  def sgd_step(carry, minibatch: losses.Rollout, phase: str = "joint", scale=None):
     params, opt_state, normalizer = carry
     (_, metrics), grads = grad_fn(params, normalizer, minibatch, nets, cfg, phase)
     if adaptive and phase != "sup":  # the step size for this step, from the KL it reaches
@@ -481,13 +489,18 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
                                       cfg.min_learning_rate)
       metrics["optimizer/learning_rate"] = opt_state[1].hyperparams["learning_rate"]
     updates, opt_state = optimizers[phase].update(grads, opt_state, params)
+    if scale is not None:  # Adam's step is linear in its step size: this scales the step size
+      updates = jax.tree.map(lambda u: u * scale, updates)
     params = optax.apply_updates(params, updates)
     params = {**params, "policy": networks_lib.project_params(params["policy"], cfg.network)}
     metrics["grad_norm"] = optax.tree.norm(grads)
     return (params, opt_state, normalizer), metrics
 
-  def run_phases(params, opt_state, normalizer, whole, minibatch_fn, key):
+  def run_phases(params, opt_state, normalizer, whole, minibatch_fn, key, env_steps):
     """Every phase's epochs over the rollout `whole`: (params, opt_state, metrics).
+
+    `env_steps` (the training's steps before this update) sets the supervised phase's step
+    size under `sup_decay_steps`.
 
     The metrics are each phase's means over its steps, plus `policy/kl_last_epoch` (the KL of
     its last epoch) and `policy/sup_error_first_epoch`; a later phase's metrics that an earlier
@@ -497,12 +510,17 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
     metrics = {}
     for i, (phase, epochs) in enumerate(phases):
       state = opt_state[phase] if per_phase else opt_state
-      step = functools.partial(sgd_step, phase=phase)
+      scale = None
+      if phase == "sup" and cfg.sup_decay_steps:
+        scale = 1.0 / (1.0 + env_steps.astype(jnp.float32) / cfg.sup_decay_steps)
+      step = functools.partial(sgd_step, phase=phase, scale=scale)
       (params, state, _), m = jax.lax.scan(
           lambda c, k: jax.lax.scan(step, c, minibatch_fn(whole, k)),
           (params, state, normalizer),
           jax.random.split(jax.random.fold_in(key, i) if i else key, epochs))
       opt_state = {**opt_state, phase: state} if per_phase else state
+      if scale is not None:
+        m["optimizer/sup_learning_rate"] = (cfg.sup_learning_rate or cfg.learning_rate) * scale
       # The KL where the phase ends, and the supervised error on its first epoch, where each
       # minibatch is new to this update's steps (the policy's error on fresh experience).
       firsts = {"policy/kl_last_epoch": jnp.mean(m["policy/kl"][-1]),
@@ -532,7 +550,7 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
       # The loss normalizes with the statistics the rollout used, so the first epoch's ratio is
       # exactly 1; the new observations enter the statistics afterwards.
       params, opt_state, metrics = run_phases(ts.params, ts.opt_state, ts.normalizer, whole,
-                                              minibatch_fn, k_sgd)
+                                              minibatch_fn, k_sgd, ts.env_steps)
       normalizer = ts.normalizer
       if cfg.normalize_observations:
         normalizer = {k: networks_lib.update_statistics(normalizer[k], whole.transitions.obs[k])
