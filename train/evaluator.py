@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from train import networks as networks_lib
+from train import wrappers
 
 
 class Policy(NamedTuple):
@@ -103,6 +104,9 @@ def make_evaluator(env, policy: Policy, num_episodes: int, episode_length: int,
   if n < 1 or length < 1:
     raise ValueError(f"an evaluation needs at least one episode of one step, got {n} episodes of "
                      f"{length} steps")
+  if (most := getattr(env, "max_batch", None)) is not None and n > most:
+    raise ValueError(f"an evaluation of {n} episodes runs them in one batch, and this env takes "
+                     f"at most {most} (EnvConfig.warp_max_envs)")
   finite = lambda x: jnp.where(jnp.isfinite(x), x, 0.0)
 
   def run(params, key, beta=None):
@@ -122,8 +126,7 @@ def make_evaluator(env, policy: Policy, num_episodes: int, episode_length: int,
       steps = alive
       qpos = s.data.qpos if record_qpos else jnp.zeros(())
       alive = alive * (1.0 - s.done)
-      s = jax.tree.map(lambda a, b: jnp.where(
-          jnp.reshape(alive > 0, alive.shape + (1,) * (a.ndim - 1)), a, b), s, first)
+      s = jax.vmap(lambda a, b, keep: wrappers.where_state(keep, a, b))(s, first, alive > 0)
       return (s, carry, alive, ret, sums), (steps, qpos, traced)
 
     (_, _, alive, ret, sums), (steps, qpos, traced) = jax.lax.scan(

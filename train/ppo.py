@@ -398,6 +398,13 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
     raise ValueError(f"num_envs={cfg.num_envs} must be divisible by num_minibatches x devices = "
                      f"{cfg.num_minibatches} x {num_shards} (each device takes an equal part of "
                      f"every minibatch)")
+  if (most := getattr(env, "max_batch", None)) is not None:
+    if num_shards > 1:
+      raise ValueError("an env whose physics runs on MuJoCo Warp (EnvConfig.impl='warp') trains "
+                       "on one device")
+    if cfg.num_envs > most:
+      raise ValueError(f"num_envs={cfg.num_envs} exceeds the env's batch limit {most} "
+                       f"(EnvConfig.warp_max_envs: Warp pools the contacts of that many envs)")
   nets = networks_lib.make_networks(cfg.network, env.observation_size, env.action_size,
                                     env.action_scale)
   train_env = wrappers.wrap_for_training(env, cfg.episode_length, cfg.action_repeat,

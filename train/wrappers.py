@@ -22,6 +22,7 @@ from typing import Any, Dict, Optional
 from flax import struct
 import jax
 import jax.numpy as jnp
+from mujoco import mjx
 
 
 # Info keys owned by the wrappers; everything else in `info` belongs to the env and is reset with it.
@@ -47,6 +48,24 @@ class State:
   done: jax.Array
   metrics: Dict[str, jax.Array] = struct.field(default_factory=dict)
   info: Dict[str, Any] = struct.field(default_factory=dict)
+
+
+def where_data(cond: jax.Array, new: Any, old: Any) -> Any:
+  """One env's simulator state: `new` where `cond` (a scalar), else `old`.
+
+  An `mjx.Data` merges as its implementation needs (`mjx.Data.where`): MuJoCo Warp keeps the
+  contacts of all envs in one pool, which belongs to no env and stays `old`'s.
+  """
+  if isinstance(old, mjx.Data):
+    return old.where(cond, new)
+  return jax.tree.map(lambda a, b: jnp.where(cond, a, b), new, old)
+
+
+def where_state(cond: jax.Array, new: State, old: State) -> State:
+  """One env's `State`: `new` where `cond` (a scalar), else `old` (its data by `where_data`)."""
+  rest = jax.tree.map(lambda a, b: jnp.where(cond, a, b), new.replace(data=None),
+                      old.replace(data=None))
+  return rest.replace(data=where_data(cond, new.data, old.data))
 
 
 class Wrapper:
@@ -173,7 +192,7 @@ class AutoResetWrapper(Wrapper):
       if "rng" in new_info and "rng" in info:
         new_info = dict(new_info, rng=jax.random.fold_in(info["rng"], 1))
     where = lambda a, b: jnp.where(state.done > 0, a, b)
-    data = jax.tree.map(where, new_data, state.data)
+    data = where_data(state.done > 0, new_data, state.data)
     obs = jax.tree.map(where, new_obs, state.obs)
     info.update(jax.tree.map(where, new_info, _env_info(info)))
     info["steps"] = jnp.where(state.done > 0, 0.0, info["steps"])

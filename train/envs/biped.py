@@ -50,6 +50,18 @@ CTRL_DT = walking.CTRL_DT
 WBC_FIELDS = controller.TUNABLE_FIELDS
 PLANNER_FIELDS = tuple(f.name for f in dataclasses.fields(mjx_dcm.PlannerConfig)
                        if f.name not in ("mass", "max_command", "min_vx", "com_height"))
+# The physics' MJX implementations (`EnvConfig.impl`).
+IMPLS = ("jax", "warp")
+
+
+def warp_missing() -> Optional[str]:
+  """Why MuJoCo Warp cannot run here (its package is missing), or None."""
+  try:
+    import warp  # pylint: disable=g-import-not-at-top,unused-import
+  except ImportError:
+    return ("EnvConfig.impl='warp' needs the warp-lang package (pip install warp-lang, or the "
+            "project's [warp] extra)")
+  return None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,6 +87,10 @@ class EnvConfig:
     wbc_overrides: (name, value) pairs replacing the WBC's gains and weights (`WBC_FIELDS`) for
       base, oracle and MBC alike, e.g. (("k_xi", 2.0),); () keeps `WBCConfig`'s defaults.
     planner_overrides: (name, value) pairs replacing planner fields (`PLANNER_FIELDS`).
+    impl: the physics' MJX implementation: "jax" (XLA) or "warp" (MuJoCo Warp, which needs the
+      `warp-lang` package; the planner, both QPs and the controller's dynamics stay on JAX).
+    warp_max_envs: with `impl="warp"`, the most envs the env is stepped in at once: Warp keeps
+      the contacts of all envs in one pool, sized for this many.
     rewards: Table III.
     randomization: Table I ranges (its beta follows `beta`).
   """
@@ -93,6 +109,8 @@ class EnvConfig:
   mbc_filter_time_constant: float = 0.005
   wbc_overrides: tuple = dataclasses.field(default=(), metadata={"keys": WBC_FIELDS})
   planner_overrides: tuple = dataclasses.field(default=(), metadata={"keys": PLANNER_FIELDS})
+  impl: str = "jax"
+  warp_max_envs: int = 16384
   rewards: rewards_lib.RewardConfig = rewards_lib.RewardConfig()
   randomization: randomize.Randomization = dataclasses.field(
       default=randomize.Randomization(), metadata={"derived": {"beta": "beta"}})
@@ -111,6 +129,12 @@ class EnvConfig:
     for name in ("terrain_roughness", "mbc_filter_time_constant"):
       if not getattr(self, name) >= 0:
         raise ValueError(f"EnvConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+    if self.impl not in IMPLS:
+      raise ValueError(f"EnvConfig.impl must be one of {IMPLS}, got {self.impl!r}")
+    if (isinstance(self.warp_max_envs, bool) or not isinstance(self.warp_max_envs, int)
+        or self.warp_max_envs < 1):
+      raise ValueError(f"EnvConfig.warp_max_envs must be an integer >= 1, got "
+                       f"{self.warp_max_envs!r}")
     fields = {f.name: f for f in dataclasses.fields(self)}
     for name in ("wbc_overrides", "planner_overrides"):
       object.__setattr__(self, name, config_lib.pairs(getattr(self, name),
@@ -155,6 +179,21 @@ class BipedEnv:
     self.config = config
     self.mj_model = self.robot.mj_model
     self.mjx_model = mjx.put_model(self.mj_model)
+    # The controller's dynamics run MJX's JAX implementation on `mjx_model`; the physics runs
+    # `physics_model`, the same model in `config.impl`.
+    self._jax_data = mjx.make_data(self.mjx_model)
+    if config.impl == "warp":
+      if why := warp_missing():
+        raise ValueError(why)
+      self.physics_model = mjx.put_model(self.mj_model, impl="warp")
+      # Warp pools the contacts of all envs: the JAX implementation's per-env allocation, for
+      # `warp_max_envs` envs; its constraint rows are per env.
+      self._physics_data = mjx.make_data(
+          self.mj_model, impl="warp",
+          naconmax=max(int(self._jax_data._impl.ncon), 1) * config.warp_max_envs,  # pylint: disable=protected-access
+          njmax=max(int(self._jax_data._impl.nefc), 1))  # pylint: disable=protected-access
+    else:
+      self.physics_model, self._physics_data = self.mjx_model, None
     wbc = {"qp_solver": config.qp_solver, **dict(config.wbc_overrides)}
     if config.qp_iterations is not None:  # validated by `WBCConfig.for_robot`
       wbc["iterations"] = int(config.qp_iterations)
@@ -201,12 +240,27 @@ class BipedEnv:
   def randomization(self) -> randomize.Randomization:
     return self.config.randomization
 
+  @property
+  def max_batch(self) -> Optional[int]:
+    """The most envs one batch may hold (`EnvConfig.warp_max_envs` under Warp), or None."""
+    return self.config.warp_max_envs if self.config.impl == "warp" else None
+
   # Engine ----------------------------------------------------------------------------------
   def true_model(self, params: randomize.ModelParams) -> mjx.Model:
+    """The randomized model in MJX's JAX implementation (the oracle's dynamics)."""
     return randomize.apply_params(self.mjx_model, params)
 
+  def true_physics_model(self, params: randomize.ModelParams) -> mjx.Model:
+    """The randomized model in the physics' implementation (`EnvConfig.impl`)."""
+    if self.physics_model is self.mjx_model:
+      return self.true_model(params)
+    return randomize.apply_params(self.physics_model, params)
+
   def dynamics(self, model: mjx.Model, data: mjx.Data, qpos, qvel) -> dynamics.Dynamics:
-    """The controller's `Dynamics` of `model` at (qpos, qvel)."""
+    """The controller's `Dynamics` of `model` (JAX implementation) at (qpos, qvel); `data` is
+    the physics' state (under Warp, its qpos and qvel are all that is read)."""
+    if self._physics_data is not None:
+      data = self._jax_data
     d = dynamics.forward_mjx(model, data.replace(qpos=qpos, qvel=qvel))
     return dynamics.from_mjx(model, d, self.walker.spec)
 
@@ -223,6 +277,9 @@ class BipedEnv:
     return jax.lax.fori_loop(0, SUBSTEPS, substep, (data, data.qpos, data.qvel))
 
   def home_data(self, model: mjx.Model) -> mjx.Data:
+    """The physics' state at the home pose (`model`: the JAX model; under Warp, its data)."""
+    if self._physics_data is not None:
+      return self._physics_data.replace(qpos=self.home_qpos)
     return mjx.make_data(model).replace(qpos=self.home_qpos)
 
   # reset / step ----------------------------------------------------------------------------
@@ -242,7 +299,8 @@ class BipedEnv:
       model = self.true_model(info["model_params"])
       tau = self.tick.torque(action, info["base_torque"], self.residual)
       data = state.data.replace(ctrl=info["alpha"] * tau)
-      data, q_obs, v_obs = self.physics(model, data, SUBSTEPS - info["delay"])
+      data, q_obs, v_obs = self.physics(self.true_physics_model(info["model_params"]), data,
+                                        SUBSTEPS - info["delay"])
       return self.finish_step(state, clock, model, data, q_obs, v_obs, tau)
 
   def _reset(self, rng: jax.Array, beta: Optional[jax.Array] = None) -> State:
@@ -276,7 +334,7 @@ class BipedEnv:
     qpos_n, qvel_n = self.tick.observe(clock.k_noise, q_obs, v_obs, clock.beta)
     dyn_base = self.dynamics(self.mjx_model, data, qpos_n, qvel_n)
     # A non-finite state must not leak: the episode ends here, on a clean standing state.
-    data = jax.tree.map(lambda new, ok: jnp.where(finite, new, ok), data, self.home_data(model))
+    data = data.where(~finite, self.home_data(model))
     out = self.tick(clock, info["planner"], dyn_true, dyn_base,
                     info["model_params"].pair_friction[:, 0], data.qpos, data.qvel, qpos_n,
                     qvel_n, tau, info["last_torque"], info["oracle_torque"], finite,

@@ -54,6 +54,7 @@ class MBC(Wrapper):
     clock = tick.next_clock(info, extra=1)  # the extra key: MBC's per-substep noise
     k_sub = clock.extra[0]
     model = env.true_model(info["model_params"])
+    physics_model = env.true_physics_model(info["model_params"])
     a = biped.SIM_DT / (self.filter_time_constant + biped.SIM_DT)
     keys = jax.random.split(k_sub, biped.SUBSTEPS)
 
@@ -71,7 +72,7 @@ class MBC(Wrapper):
       tau_i, _ = tick.controller(dyn_f, refs, None)
       fifo = jnp.concatenate([tau_i[None], fifo[:-1]], axis=0)  # fifo[k]: computed k ms ago
       applied = jnp.clip(fifo[info["delay"]], -tick.torque_limits, tick.torque_limits)
-      d = mjx.step(model, d.replace(ctrl=info["alpha"] * applied))
+      d = mjx.step(physics_model, d.replace(ctrl=info["alpha"] * applied))
       return d, planner, q_f, v_f, fifo, applied
 
     carry = (state.data, info["planner"], info["mbc_qpos"], info["mbc_qvel"], info["mbc_fifo"],
