@@ -24,6 +24,10 @@ import numpy as np
 
 CONTACT_RADIUS = 0.005  # m, radius of the foot contact spheres
 HOME_PENETRATION = 0.0005  # m, the home keyframe presses each contact sphere this far in
+# The Newton solver's iteration and line-search limits: MJX runs a batch of envs until the
+# slowest converges or reaches them (`robots.import_mjcf` caps an imported model's at these).
+SOLVER_ITERATIONS = 8
+SOLVER_LS_ITERATIONS = 8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,8 +150,8 @@ def build_spec(p: BipedParams, terrain: Terrain = Terrain()) -> mujoco.MjSpec:
   opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
   opt.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
   opt.solver = mujoco.mjtSolver.mjSOL_NEWTON
-  opt.iterations = 8
-  opt.ls_iterations = 8
+  opt.iterations = SOLVER_ITERATIONS
+  opt.ls_iterations = SOLVER_LS_ITERATIONS
   spec.visual.global_.offwidth = 640
   spec.visual.global_.offheight = 480
 

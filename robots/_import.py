@@ -27,6 +27,10 @@
   over (`_sole_centre`): the middle of the sole unless the ankle is weak.
 * **Timestep.** The controller runs physics at `TIMESTEP` (1 ms, five steps per 200 Hz control
   tick): another timestep is converted, with a logged warning, or refused under `strict=True`.
+* **Solver.** The constraint solver's iteration limits are capped at the authored robots'
+  (`_biped.SOLVER_ITERATIONS`, `_biped.SOLVER_LS_ITERATIONS`: 8 and 8, logged when lowered).
+  MJX steps a batch of envs until the slowest has converged or reached them, so MuJoCo's
+  defaults (100 and 50) make a batch as slow as its hardest contact.
 * **Home pose.** Bent knees: each knee flexes until its hip-to-ankle distance is
   `HOME_LEG_EXTENSION` of the straight leg's; hip and ankle joints then put each sole level,
   straight ahead, at its reference lateral offset, at the same height as the other, and both feet
@@ -201,6 +205,7 @@ def import_mjcf(path: str | os.PathLike | mujoco.MjSpec, *, name: str | None = N
   # Edit the spec: names, motors, timestep, collisions, floor, sites, pairs.
   _name_unnamed(spec, elements, legs, torso)
   spec.option.timestep = TIMESTEP
+  _cap_solver(spec, name)
   _motors(elements["actuators"], limits)
   floor_name = _floor(spec, elements["geoms"], model, terrain)
   for pair in list(spec.pairs):
@@ -307,6 +312,17 @@ def _unique(taken: set, base: str) -> str:
     n, k = f"{base}_{k}", k + 1
   taken.add(n)
   return n
+
+
+def _cap_solver(spec, name):
+  """Caps the solver's iteration limits at the authored robots' (logged)."""
+  opt = spec.option
+  old = (int(opt.iterations), int(opt.ls_iterations))
+  new = (min(old[0], _biped.SOLVER_ITERATIONS), min(old[1], _biped.SOLVER_LS_ITERATIONS))
+  if new != old:
+    opt.iterations, opt.ls_iterations = new
+    _log.info("%s: solver iterations %d and line-search iterations %d capped at %d and %d", name,
+              *old, *new)
 
 
 def _check_timestep(model, name, strict):

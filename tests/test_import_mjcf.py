@@ -166,6 +166,20 @@ def test_timestep_conversion_is_logged_and_strict_refuses(caplog):
     _import(strict=True)
 
 
+def test_solver_limits_are_capped_at_the_authored_robots_and_logged(small, caplog):
+  """MuJoCo's default limits (100 iterations, 50 line-search ones: the fixture sets none) are
+  capped at the authored robots' 8 and 8; lower limits are kept."""
+  m = small.mj_model
+  assert (m.opt.iterations, m.opt.ls_iterations) == (_biped.SOLVER_ITERATIONS,
+                                                     _biped.SOLVER_LS_ITERATIONS) == (8, 8)
+  with caplog.at_level(logging.INFO, logger="robots._import"):
+    _import()
+  assert "solver iterations 100 and line-search iterations 50 capped at 8 and 8" in caplog.text
+  low = _import(_edit('<option timestep="0.002"/>',
+                      '<option timestep="0.002" iterations="3" ls_iterations="5"/>')).mj_model
+  assert (low.opt.iterations, low.opt.ls_iterations) == (3, 5)
+
+
 def _one_leg():
   """The fixture without its right leg (body and actuators)."""
   start = XML.index('      <body name="right_hip"')

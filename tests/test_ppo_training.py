@@ -114,6 +114,42 @@ def test_checkpoint_roundtrip_and_export_give_identical_actions(tmp_path, superv
     assert float(restored.opt_state["rl"][1].hyperparams["learning_rate"]) != cfg.learning_rate
 
 
+def test_policy_average_is_polyak_checkpoints_and_acts(tmp_path):
+  """`policy_ema`: after each update the average is d * average + (1 - d) * params; it is
+  checkpointed, and it is what `make_policy` (evaluations, exports) acts with."""
+  cfg = _tiny_cfg(policy_ema=0.5)
+  env = envs.make("point_mass_oracle", residual=cfg.residual)
+  ppo = ppo_lib.make_ppo(env, cfg)
+  ts = ppo.place(ppo.init(jax.random.PRNGKey(0)))
+  rs = ppo.reset(jax.random.PRNGKey(1))
+  expected = ts.params["policy"]
+  for _ in range(3):
+    ts, rs, _ = ppo.training_step(ts, rs)
+    expected = jax.tree.map(lambda a, p: 0.5 * a + 0.5 * p, expected, ts.params["policy"])
+  leaves = lambda t: np.concatenate([np.ravel(x) for x in jax.tree.leaves(t)])
+  np.testing.assert_allclose(leaves(ts.policy_average), leaves(expected), rtol=1e-5, atol=1e-7)
+  assert np.abs(leaves(ts.policy_average) - leaves(ts.params["policy"])).max() > 1e-5
+  assert ts.acting_policy is ts.policy_average
+
+  checkpoint.save(str(tmp_path), ts, ppo_lib.config_to_dict(cfg))
+  restored, _ = checkpoint.restore(str(tmp_path), ppo.init(jax.random.PRNGKey(9)))
+  np.testing.assert_array_equal(leaves(restored.policy_average), leaves(ts.policy_average))
+
+  obs = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(5), 3)).obs
+  carry = networks_lib.init_carry(cfg.network, (3,))
+  _, act = trainer.make_policy(ppo, ts)(carry, obs)
+  _, act_avg = trainer.make_policy(ppo, ts.replace(params={**ts.params, "policy": expected},
+                                                   policy_average=None))(carry, obs)
+  _, act_latest = trainer.make_policy(ppo, ts.replace(policy_average=None))(carry, obs)
+  np.testing.assert_allclose(np.asarray(act), np.asarray(act_avg), rtol=1e-4, atol=1e-6)
+  assert np.abs(np.asarray(act) - np.asarray(act_latest)).max() > 1e-5
+
+  off = ppo_lib.make_ppo(env, _tiny_cfg()).init(jax.random.PRNGKey(0))
+  assert off.policy_average is None and off.acting_policy is off.params["policy"]
+  with pytest.raises(config_lib.ConfigError, match=r"policy_ema must lie in \[0, 1\)"):
+    _tiny_cfg(policy_ema=1.0)
+
+
 def test_unknown_robot_lists_known_envs():
   with pytest.raises(KeyError) as e:
     envs.make("no_such_robot")

@@ -399,7 +399,7 @@ def train(robot: str = "kangaroo", method: Optional[str] = None, *, out: str,
 
   def export(ts, directory: str) -> None:
     export_lib.export_policy(
-        directory, ppo.networks, ts.params["policy"], ts.normalizer["state"],
+        directory, ppo.networks, ts.acting_policy, ts.normalizer["state"],
         cfg.normalize_observations,
         extra_config={"robot": cfg.robot, **_robot_source(cfg.robot), "method": cfg.method,
                       "residual": cfg.residual,

@@ -90,6 +90,11 @@ class PPOConfig:
     desired_kl: the KL that the adaptive schedule aims at (k3 estimate, mean over the
       minibatch's steps).
     max_grad_norm: gradient-norm clip, applied to the actor's and the critic's gradients apart.
+    policy_ema: Polyak averaging of the actor: after every update the average moves to
+      `policy_ema * average + (1 - policy_ema) * params` (a horizon of about
+      1 / (1 - policy_ema) updates), and evaluations, exports and `trainer.make_policy` act with
+      the average; the rollouts and the losses keep the latest parameters. 0: off (the latest
+      parameters act everywhere).
     entropy_cost: weight of the entropy bonus in L_rl.
     value_cost: weight of the value MSE in L_rl.
     discounting: gamma.
@@ -135,6 +140,7 @@ class PPOConfig:
   min_learning_rate: float = 1e-5
   desired_kl: float = 0.01
   max_grad_norm: float = 1.0
+  policy_ema: float = 0.0
   entropy_cost: float = 1e-3
   value_cost: float = 0.5
   discounting: float = 0.99
@@ -180,6 +186,8 @@ class PPOConfig:
       if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
         raise ValueError(f"PPOConfig.{name} must be a finite number >= 0, got "
                          f"{getattr(self, name)!r}")
+    if not 0 <= self.policy_ema < 1:
+      raise ValueError(f"PPOConfig.policy_ema must lie in [0, 1), got {self.policy_ema!r}")
     for name in ("discounting", "gae_lambda"):
       if not 0 <= getattr(self, name) <= 1:
         raise ValueError(f"PPOConfig.{name} must lie in [0, 1], got {getattr(self, name)!r}")
@@ -274,6 +282,7 @@ class TrainingState:
     env_steps: () env steps so far.
     update_steps: () updates so far.
     rng: (2,) PRNG key (raw uint32, so it checkpoints as an array).
+    policy_average: the actor's Polyak average (`PPOConfig.policy_ema`); None when off.
   """
   params: Dict[str, Any]
   opt_state: Any
@@ -281,6 +290,13 @@ class TrainingState:
   env_steps: jax.Array
   update_steps: jax.Array
   rng: jax.Array
+  policy_average: Any = None
+
+  @property
+  def acting_policy(self) -> Any:
+    """The actor parameters that evaluations and exports act with: the Polyak average where
+    `PPOConfig.policy_ema` keeps one, else the latest."""
+    return self.params["policy"] if self.policy_average is None else self.policy_average
 
 
 class RolloutState(NamedTuple):
@@ -441,7 +457,8 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
     return TrainingState(params=params, opt_state=init_opt_state(params),
                          normalizer=normalizer, env_steps=jnp.zeros((), jnp.int64
                          if jax.config.jax_enable_x64 else jnp.int32),
-                         update_steps=jnp.zeros((), jnp.int32), rng=key)
+                         update_steps=jnp.zeros((), jnp.int32), rng=key,
+                         policy_average=params["policy"] if cfg.policy_ema else None)
 
   def reset(key: jax.Array) -> RolloutState:
     env_state = train_env.reset(jax.random.split(key, cfg.num_envs))
@@ -568,9 +585,13 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
           metrics[f"rollout/{k}"] = stats.pop(k) / cfg.steps_per_update
       metrics.update({f"episode/{k}": v for k, v in stats.items()})
       metrics["rollout/reward"] = jnp.mean(whole.transitions.reward)
+      average = ts.policy_average
+      if average is not None:
+        average = jax.tree.map(lambda a, p: cfg.policy_ema * a + (1.0 - cfg.policy_ema) * p,
+                               average, params["policy"])
       ts = TrainingState(params=params, opt_state=opt_state, normalizer=normalizer,
                          env_steps=ts.env_steps + cfg.steps_per_update,
-                         update_steps=ts.update_steps + 1, rng=rng)
+                         update_steps=ts.update_steps + 1, rng=rng, policy_average=average)
       return ts, metrics
     return rollout_step, update_step
 

@@ -120,7 +120,7 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
   evaluator = None
   if marks:
     evaluate_fn = make_training_evaluator(env, ppo.networks, cfg)
-    eval_args = ((ts.params["policy"], ts.normalizer), eval_key)
+    eval_args = ((ts.acting_policy, ts.normalizer), eval_key)
     # Traced (or loaded from disk) on the compile's own thread.
     evaluator = _BackgroundCompile(lambda: traces.Program(
         evaluate_fn, eval_args, "evaluator", traces.folder(), key).compile())
@@ -139,7 +139,7 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
   compile_s = time.perf_counter() - t_start
   if marks and marks[0] == 0:
     marks.pop(0)
-    pending.append((ts.params["policy"], ts.normalizer, int(ts.env_steps)))
+    pending.append((ts.acting_policy, ts.normalizer, int(ts.env_steps)))
   train_s = 0.0
   while int(ts.env_steps) < cfg.num_timesteps:
     t0 = time.perf_counter()
@@ -161,7 +161,7 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
     metrics["time/compile_s"] = compile_s
     if marks and steps >= marks[0]:  # the last mark is num_timesteps: the final update evaluates
       marks = [m for m in marks if m > steps]
-      pending.append((ts.params["policy"], ts.normalizer, steps))
+      pending.append((ts.acting_policy, ts.normalizer, steps))
     last = steps >= cfg.num_timesteps
     while pending and (last or evaluator.ready()):
       out = evaluate(*pending.pop(0))
@@ -252,7 +252,7 @@ def make_policy(ppo: ppo_lib.PPO, ts: ppo_lib.TrainingState, deterministic: bool
 
   def policy(carry, obs, key=None):
     x = networks_lib.normalize(ts.normalizer["state"], obs["state"], nets.config.obs_clip)
-    carry, mean, log_std = nets.actor.apply(ts.params["policy"], carry, x)
+    carry, mean, log_std = nets.actor.apply(ts.acting_policy, carry, x)
     if deterministic:
       return carry, mean
     return carry, mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
