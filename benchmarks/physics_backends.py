@@ -39,9 +39,7 @@ IMPLS = ("jax", "warp")
 
 def warp_unavailable() -> str | None:
   """Why `impl="warp"` cannot run here, or None."""
-  try:
-    import warp  # pylint: disable=g-import-not-at-top,unused-import
-  except ImportError:
+  if biped.warp_missing():
     return "warp-lang is not installed"
   if jax.default_backend() != "gpu":
     return f"MuJoCo Warp runs on a CUDA GPU; this backend is {jax.default_backend()}"
