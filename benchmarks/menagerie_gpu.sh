@@ -18,18 +18,14 @@ SETS=${SETS:-}
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null
 quiet() { grep -v "Failed to import"; }
+source "$(dirname "$0")/side_by_side.sh"
 train() {  # ROBOT: BOR at train.run's defaults, evaluation success against training time
   python3 benchmarks/time_to_success.py --robot "$1" --num-timesteps "$STEPS" --num-evals 6 \
     --timeout "$TIMEOUT" --out "$OUT/$1" --config "defaults:checkpoint_every=20${SETS:+,$SETS}" \
     2>&1 | quiet | tail -4
 }
 if [ "${PARALLEL:-0}" = 1 ]; then
-  n=$(echo $ROBOTS | wc -w)
-  for r in $ROBOTS; do
-    (XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $n, 3))") train "$r" \
-      > "$OUT/train_$r.log" 2>&1) &
-  done
-  wait
+  side_by_side train $ROBOTS
 fi
 for r in $ROBOTS; do
   echo "== $r"

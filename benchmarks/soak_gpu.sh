@@ -19,6 +19,7 @@ TIMEOUT=${TIMEOUT:-300}
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null
 quiet() { grep -v "Failed to import"; }
+source "$(dirname "$0")/side_by_side.sh"
 train_only() {  # ROBOT: BOR at train.run's defaults, no evaluation
   mkdir -p "$OUT/$1"
   timeout "$TIMEOUT" python3 -m train.run --robot "$1" --num-timesteps "$STEPS" \
@@ -28,12 +29,7 @@ train_only() {  # ROBOT: BOR at train.run's defaults, no evaluation
 parallel=0
 if [ "${EVALS:-3}" = 0 ] && [ "${PARALLEL:-0}" = 1 ]; then parallel=1; fi
 if [ "$parallel" = 1 ]; then
-  n=$(echo $ROBOTS | wc -w)
-  for r in $ROBOTS; do
-    (XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $n, 3))") train_only "$r" \
-      > "$OUT/train_$r.log" 2>&1) &
-  done
-  wait
+  side_by_side train_only $ROBOTS
   for r in $ROBOTS; do echo "== $r training"; cat "$OUT/train_$r.log"; done
 fi
 for r in $ROBOTS; do
