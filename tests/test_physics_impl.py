@@ -90,3 +90,21 @@ def test_warp_env_evaluates_like_jax_and_rejects_a_batch_beyond_its_pool(both):
   cfg = ppo_lib.make_config("bor", robot="kangaroo", num_envs=8, num_minibatches=2)
   with pytest.raises(ValueError, match="exceeds the env's batch limit 4"):
     ppo_lib.make_ppo(env, cfg)
+
+
+@needs_warp
+def test_mbc_on_warp_follows_jax():
+  """MBC (the controller at 1 kHz, its own physics loop) on Warp: 5 control steps of 2 envs
+  within 1e-4 of the JAX implementation (measured: 9e-6), the same rewards to 1e-3."""
+  from train.envs import mbc  # pylint: disable=g-import-not-at-top
+  runs = {}
+  for impl in ("jax", "warp"):
+    env = mbc.MBC(biped.BipedEnv("kangaroo", biped.EnvConfig(beta=1.0, impl=impl,
+                                                             warp_max_envs=2)))
+    reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+    s = reset(jax.random.split(jax.random.PRNGKey(0), 2))
+    for _ in range(5):
+      s = step(s, jnp.zeros((2, env.action_size)))
+    runs[impl] = np.asarray(s.data.qpos), np.asarray(s.reward)
+  assert np.abs(runs["warp"][0] - runs["jax"][0]).max() < 1e-4
+  np.testing.assert_allclose(runs["warp"][1], runs["jax"][1], rtol=1e-3)
