@@ -83,6 +83,8 @@ MATRIX = [
     (["--out", "{run}", "--resume", "--set", "residual=false"], "--resume cannot change residual"),
     (["--out", "{torn}", "--resume"], "config.json does not read as JSON"),
     (["--devices", "two"], "--devices expects 'all' or a positive integer"),
+    # Refused while the env is built: no config.json is left to block the corrected command.
+    (["--set", "env.contact_model=bogus"], "contact_model must be one of ('points', 'wrench')"),
 ]
 
 

@@ -339,11 +339,6 @@ def train(robot: str = "kangaroo", method: Optional[str] = None, *, out: str,
       raise TrainError(f"--out {out} holds a run ({', '.join(found)}); pass --resume to "
                        "continue it or --overwrite to replace it")
     _clear_earlier_run(out, progress.log)
-  config_dict = ppo_lib.config_to_dict(cfg)
-  if is_main:
-    with open(os.path.join(out, "config.json"), "w") as f:
-      json.dump(config_dict, f, indent=2)
-
   try:
     env = envs.make(cfg.robot, cfg.env, residual=cfg.residual)
   except KeyError as e:
@@ -354,6 +349,12 @@ def train(robot: str = "kangaroo", method: Optional[str] = None, *, out: str,
     ppo = ppo_lib.make_ppo(env, cfg, devices)
   except ValueError as e:
     raise TrainError(str(e)) from None
+  # Written once the env and the training setup accept the config: a refused run leaves no
+  # config.json behind to block the corrected command.
+  config_dict = ppo_lib.config_to_dict(cfg)
+  if is_main:
+    with open(os.path.join(out, "config.json"), "w") as f:
+      json.dump(config_dict, f, indent=2)
   initial_state = None
   metrics_path = os.path.join(out, "metrics.jsonl")
   if resume and checkpoint.steps(out):
