@@ -82,10 +82,7 @@ def run(env, impl: str, batch: int, steps: int, randomized: bool):
     template = mjx.make_data(model)
   else:
     model = mjx.put_model(mj, impl="warp")
-    # Warp pools contacts over the envs: the JAX implementation's per-env counts, times the batch.
-    ref = mjx.make_data(env.mjx_model)  # pylint: disable=protected-access
-    template = mjx.make_data(mj, impl="warp", naconmax=int(ref._impl.ncon) * batch,
-                             njmax=max(int(ref._impl.nefc), 1))
+    template = biped.warp_data(mj, mjx.make_data(env.mjx_model), batch)
   model_axes = None
   if randomized:  # the same draws for both implementations, from the nominal JAX model
     params = jax.vmap(lambda k: randomize.sample_params(env.mjx_model, k, env.randomization))(

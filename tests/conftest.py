@@ -132,7 +132,7 @@ LONGEST_FIRST = (
 )
 
 
-def pytest_collection_modifyitems(session, config, items):
+def pytest_collection_modifyitems(items):
   def rank(item):
     for i, prefix in enumerate(LONGEST_FIRST):
       if item.nodeid.startswith(prefix):

@@ -64,6 +64,15 @@ def warp_missing() -> Optional[str]:
   return None
 
 
+def warp_data(mj_model, jax_data: mjx.Data, num_envs: int) -> mjx.Data:
+  """One env's MuJoCo Warp state for batches of up to `num_envs` envs: Warp pools the contacts
+  of all envs, so the pool holds `num_envs` times the per-env contacts that MJX's JAX
+  implementation allocates (`jax_data`, of the same model); its constraint rows are per env."""
+  impl = jax_data._impl  # pylint: disable=protected-access
+  return mjx.make_data(mj_model, impl="warp", naconmax=max(int(impl.ncon), 1) * int(num_envs),
+                       njmax=max(int(impl.nefc), 1))
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
   """Everything the biped env reads (hashable; saved beside checkpoints).
@@ -180,20 +189,15 @@ class BipedEnv:
     self.mj_model = self.robot.mj_model
     self.mjx_model = mjx.put_model(self.mj_model)
     # The controller's dynamics run MJX's JAX implementation on `mjx_model`; the physics runs
-    # `physics_model`, the same model in `config.impl`.
-    self._jax_data = mjx.make_data(self.mjx_model)
+    # `physics_model`, the same model in `config.impl`. Under Warp, `_physics_data` is its
+    # home state and `_jax_data` the JAX state the dynamics are computed on; both None on JAX.
+    self.physics_model, self._physics_data, self._jax_data = self.mjx_model, None, None
     if config.impl == "warp":
       if why := warp_missing():
         raise ValueError(why)
       self.physics_model = mjx.put_model(self.mj_model, impl="warp")
-      # Warp pools the contacts of all envs: the JAX implementation's per-env allocation, for
-      # `warp_max_envs` envs; its constraint rows are per env.
-      self._physics_data = mjx.make_data(
-          self.mj_model, impl="warp",
-          naconmax=max(int(self._jax_data._impl.ncon), 1) * config.warp_max_envs,  # pylint: disable=protected-access
-          njmax=max(int(self._jax_data._impl.nefc), 1))  # pylint: disable=protected-access
-    else:
-      self.physics_model, self._physics_data = self.mjx_model, None
+      self._jax_data = mjx.make_data(self.mjx_model)
+      self._physics_data = warp_data(self.mj_model, self._jax_data, config.warp_max_envs)
     wbc = {"qp_solver": config.qp_solver, **dict(config.wbc_overrides)}
     if config.qp_iterations is not None:  # validated by `WBCConfig.for_robot`
       wbc["iterations"] = int(config.qp_iterations)
@@ -243,7 +247,7 @@ class BipedEnv:
   @property
   def max_batch(self) -> Optional[int]:
     """The most envs one batch may hold (`EnvConfig.warp_max_envs` under Warp), or None."""
-    return self.config.warp_max_envs if self.config.impl == "warp" else None
+    return None if self._physics_data is None else self.config.warp_max_envs
 
   # Engine ----------------------------------------------------------------------------------
   def true_model(self, params: randomize.ModelParams) -> mjx.Model:
@@ -252,7 +256,7 @@ class BipedEnv:
 
   def true_physics_model(self, params: randomize.ModelParams) -> mjx.Model:
     """The randomized model in the physics' implementation (`EnvConfig.impl`)."""
-    if self.physics_model is self.mjx_model:
+    if self._physics_data is None:
       return self.true_model(params)
     return randomize.apply_params(self.physics_model, params)
 
