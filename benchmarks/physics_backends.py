@@ -81,7 +81,7 @@ def run(env, impl: str, batch: int, steps: int, randomized: bool):
     model = env.mjx_model
     template = mjx.make_data(model)
   else:
-    model = mjx.put_model(mj, impl="warp")
+    model = biped.warp_model(mj)
     template = biped.warp_data(mj, mjx.make_data(env.mjx_model), batch)
   model_axes = None
   if randomized:  # the same draws for both implementations, from the nominal JAX model

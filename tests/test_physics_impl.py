@@ -108,3 +108,18 @@ def test_mbc_on_warp_follows_jax():
     runs[impl] = np.asarray(s.data.qpos), np.asarray(s.reward)
   assert np.abs(runs["warp"][0] - runs["jax"][0]).max() < 1e-4
   np.testing.assert_allclose(runs["warp"][1], runs["jax"][1], rtol=1e-3)
+
+
+@needs_warp
+def test_warp_model_quiets_only_the_solver_limit_warnings(both, caplog):
+  """The env's Warp model keeps every overflow warning but the two for reaching the fixed
+  solver limits, which every step of a capped model would otherwise print."""
+  from mujoco.mjx.third_party.mujoco_warp._src import types as warp_types  # pylint: disable=g-import-not-at-top
+  over = warp_types.OverflowType
+  env = both["warp"][0]
+  bits = int(env.physics_model.opt._impl.warn_overflow)  # pylint: disable=protected-access
+  assert not bits & int(over.ITERATIONS | over.LS_ITERATIONS)
+  assert bits == int(over.ALL) & ~int(over.ITERATIONS | over.LS_ITERATIONS)
+  with caplog.at_level("INFO", logger="train.envs.biped"):
+    biped.warp_model(env.mj_model)
+  assert "solver limits 8 / 8 iterations" in caplog.text

@@ -22,6 +22,7 @@ replanning on the true foot touchdowns); both run the same `wbc_jax` controller,
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from typing import Dict, Optional
 
@@ -50,6 +51,8 @@ CTRL_DT = walking.CTRL_DT
 WBC_FIELDS = controller.TUNABLE_FIELDS
 PLANNER_FIELDS = tuple(f.name for f in dataclasses.fields(mjx_dcm.PlannerConfig)
                        if f.name not in ("mass", "max_command", "min_vx", "com_height"))
+_LOG = logging.getLogger(__name__)
+
 # The physics' MJX implementations (`EnvConfig.impl`).
 IMPLS = ("jax", "warp")
 
@@ -62,6 +65,21 @@ def warp_missing() -> Optional[str]:
     return ("EnvConfig.impl='warp' needs the warp-lang package (pip install warp-lang, or the "
             "project's [warp] extra)")
   return None
+
+
+def warp_model(mj_model) -> mjx.Model:
+  """`mj_model` on MuJoCo Warp. Its solver runs a fixed `opt.iterations` / `opt.ls_iterations`
+  (as MJX's JAX implementation does, and as `robots.import_mjcf` caps them), so Warp's printed
+  warning for every step that reaches them is turned off; its other overflow warnings (contact
+  and constraint pools, bad accelerations) stay on."""
+  from mujoco.mjx.third_party.mujoco_warp._src import types as warp_types  # pylint: disable=g-import-not-at-top
+  model = mjx.put_model(mj_model, impl="warp")
+  limits = warp_types.OverflowType.ITERATIONS | warp_types.OverflowType.LS_ITERATIONS
+  opt = model.opt._impl  # pylint: disable=protected-access
+  _LOG.info("MuJoCo Warp: solver limits %d / %d iterations (no warning when reached)",
+               mj_model.opt.iterations, mj_model.opt.ls_iterations)
+  return model.replace(opt=model.opt.replace(
+      _impl=opt.replace(warn_overflow=int(opt.warn_overflow) & ~int(limits))))
 
 
 def warp_data(mj_model, jax_data: mjx.Data, num_envs: int) -> mjx.Data:
@@ -195,7 +213,7 @@ class BipedEnv:
     if config.impl == "warp":
       if why := warp_missing():
         raise ValueError(why)
-      self.physics_model = mjx.put_model(self.mj_model, impl="warp")
+      self.physics_model = warp_model(self.mj_model)
       self._jax_data = mjx.make_data(self.mjx_model)
       self._physics_data = warp_data(self.mj_model, self._jax_data, config.warp_max_envs)
     wbc = {"qp_solver": config.qp_solver, **dict(config.wbc_overrides)}
