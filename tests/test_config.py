@@ -97,7 +97,8 @@ def test_batch_settings_follow_the_users_batch():
   from train import params
   large = params.ppo_defaults("kangaroo", "gpu")
   assert (large["unroll_length"], large["num_minibatches"], large["num_updates_per_batch"],
-          large["sup_updates_per_batch"], large["supervision"]) == (16, 16, 4, 8, "phased")
+          large["sup_updates_per_batch"], large["supervision"], large["policy_ema"]) == (
+              16, 16, 4, 8, "phased", 0.8)
   # A small batch on a GPU trains with the small batch's settings, as a CPU does.
   for small in (params.ppo_defaults("kangaroo", "gpu", 512),
                 params.ppo_defaults("kangaroo", "gpu", "512"),
@@ -105,6 +106,7 @@ def test_batch_settings_follow_the_users_batch():
     assert (small["unroll_length"], small["num_minibatches"],
             small["num_updates_per_batch"]) == (32, 4, 16)
     assert "supervision" not in small  # the config's default, "joint"
+    assert "policy_ema" not in small  # the config's default: act with the last parameters
   assert params.ppo_defaults("kangaroo", "gpu", 512)["num_envs"] == 512
   # A large batch on a CPU takes the large batch's settings; the user's own flags still win.
   cfg = run.default_config("kangaroo", "bor", {"num_envs": 4096, "num_minibatches": 8})

@@ -336,14 +336,17 @@ def test_large_batch_defaults_per_sample_on_the_point_mass():
   that they replaced, and against the small-batch settings, after 262,144 samples of the
   point-mass task (tiny networks, seed 0). Measured on seeds 0-2: 0.163-0.176 N against
   0.209-0.243 N for the joint loss, and 0.042-0.047 N at 512 envs (docs/results.md, "Large
-  batches per sample, on the point mass"): per sample the large batch is 3.7-4x behind."""
+  batches per sample, on the point mass"): per sample the large batch is 3.7-4x behind. The
+  policy is scored with its last parameters (`policy_ema=0`): the large batch's average over
+  about 5 updates does not change training, and after this run's 2 updates it would still weigh
+  the initial actor by 0.64."""
   from train import params
   env = envs.make("point_mass_oracle", residual=True)
 
   def error(num_envs, **extra):
     cfg = ppo_lib.make_config("bor", episode_length=50, num_timesteps=262_144, seed=0, **TINY)
     cfg = config_lib.override(cfg, {"num_envs": num_envs, **params.batch_defaults(num_envs),
-                                    **extra})
+                                    "policy_ema": 0.0, **extra})
     return _oracle_error(trainer.train(env, cfg), env)
 
   large = error(8192)

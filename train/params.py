@@ -38,13 +38,16 @@ BIPED = {
 # 7-18. The LSTM replay of those 192 Adam steps is unrolled (`replay_unroll`): the same
 # arithmetic, and the update at 8192 envs takes 358 ms instead of 808 ms on one H200. At 110,139
 # training steps/s on one H100, seed 0 reached 96.9% success after 55 s of training (6.0 M steps)
-# and seed 1 81.2% at 43 s, then 16.4% at 61 s (docs/results.md, "BOR at 8192 envs on one GPU").
+# and seed 1 81.2% at 43 s, then 16.4% at 61 s. Evaluations and exports act with a Polyak
+# average of the actor over about 5 updates (`policy_ema` 0.8), which leaves training as it is:
+# the same seed 1 then scores 93.8% at 6.0 M steps where its last parameters score 16.4%, and
+# seed 2 98.4% (docs/results.md, "BOR at 8192 envs on one GPU").
 SMALL_BATCH = {"unroll_length": 32, "num_minibatches": 4, "num_updates_per_batch": 16,
                "learning_rate": 5e-4}
 LARGE_BATCH = {"unroll_length": 16, "num_minibatches": 16, "supervision": "phased",
                "num_updates_per_batch": 4, "sup_updates_per_batch": 8, "replay_unroll": 16,
                "learning_rate_schedule": "adaptive", "learning_rate": 1e-5,
-               "min_learning_rate": 1e-7, "sup_learning_rate": 5e-4}
+               "min_learning_rate": 1e-7, "sup_learning_rate": 5e-4, "policy_ema": 0.8}
 LARGE_BATCH_FROM = 2048
 
 # Per backend, the batch: a CPU trains a handful of envs, a GPU thousands.
