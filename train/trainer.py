@@ -114,16 +114,7 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
   # A fresh run evaluates at step 0 too; a resumed one only at the marks still ahead.
   marks = [m for m in eval_steps(cfg) if m > start or m == start == 0]
   eval_key = jax.random.PRNGKey(cfg.seed + 2)
-  # The evaluator compiles in the background while training runs; evaluations that fall due
-  # before it is ready wait in `pending` (with the parameters of their step) and run as soon as
-  # it is, so neither the first update nor the training throughput waits for it.
   evaluator = None
-  if marks:
-    evaluate_fn = make_training_evaluator(env, ppo.networks, cfg)
-    eval_args = ((ts.acting_policy, ts.normalizer), eval_key)
-    # Traced (or loaded from disk) on the compile's own thread.
-    evaluator = _BackgroundCompile(lambda: traces.Program(
-        evaluate_fn, eval_args, "evaluator", traces.folder(), key).compile())
   pending = []
 
   def evaluate(policy_params, normalizer, env_steps: int) -> Dict[str, float]:
@@ -137,6 +128,16 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
 
   rollout_c, update_c = (c.compiled() for c in compiles)
   compile_s = time.perf_counter() - t_start
+  # The evaluator compiles in the background while training runs, started once the update's
+  # programs are ready so that its compile does not share the host with theirs; evaluations
+  # that fall due before it is ready wait in `pending` (with the parameters of their step) and
+  # run as soon as it is, so neither the first update nor the training throughput waits for it.
+  if marks:
+    evaluate_fn = make_training_evaluator(env, ppo.networks, cfg)
+    eval_args = ((ts.acting_policy, ts.normalizer), eval_key)
+    # Traced (or loaded from disk) on the compile's own thread.
+    evaluator = _BackgroundCompile(lambda: traces.Program(
+        evaluate_fn, eval_args, "evaluator", traces.folder(), key).compile())
   if marks and marks[0] == 0:
     marks.pop(0)
     pending.append((ts.acting_policy, ts.normalizer, int(ts.env_steps)))
