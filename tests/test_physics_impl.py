@@ -114,11 +114,10 @@ def test_mbc_on_warp_follows_jax():
 def test_warp_model_quiets_only_the_solver_limit_warnings(both, caplog):
   """The env's Warp model keeps every overflow warning but the two for reaching the fixed
   solver limits, which every step of a capped model would otherwise print."""
-  from mujoco.mjx.third_party.mujoco_warp._src import types as warp_types  # pylint: disable=g-import-not-at-top
-  over = warp_types.OverflowType
+  from mujoco.mjx.third_party import mujoco_warp as mjw  # pylint: disable=g-import-not-at-top
+  over = mjw.OverflowType
   env = both["warp"][0]
   bits = int(env.physics_model.opt._impl.warn_overflow)  # pylint: disable=protected-access
-  assert not bits & int(over.ITERATIONS | over.LS_ITERATIONS)
   assert bits == int(over.ALL) & ~int(over.ITERATIONS | over.LS_ITERATIONS)
   with caplog.at_level("INFO", logger="train.envs.biped"):
     biped.warp_model(env.mj_model)

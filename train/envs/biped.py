@@ -72,14 +72,14 @@ def warp_model(mj_model) -> mjx.Model:
   (as MJX's JAX implementation does, and as `robots.import_mjcf` caps them), so Warp's printed
   warning for every step that reaches them is turned off; its other overflow warnings (contact
   and constraint pools, bad accelerations) stay on."""
-  from mujoco.mjx.third_party.mujoco_warp._src import types as warp_types  # pylint: disable=g-import-not-at-top
+  from mujoco.mjx.third_party import mujoco_warp as mjw  # pylint: disable=g-import-not-at-top
   model = mjx.put_model(mj_model, impl="warp")
-  limits = warp_types.OverflowType.ITERATIONS | warp_types.OverflowType.LS_ITERATIONS
+  limits = int(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
   opt = model.opt._impl  # pylint: disable=protected-access
   _LOG.info("MuJoCo Warp: solver limits %d / %d iterations (no warning when reached)",
-               mj_model.opt.iterations, mj_model.opt.ls_iterations)
+            mj_model.opt.iterations, mj_model.opt.ls_iterations)
   return model.replace(opt=model.opt.replace(
-      _impl=opt.replace(warn_overflow=int(opt.warn_overflow) & ~int(limits))))
+      _impl=opt.replace(warn_overflow=int(opt.warn_overflow) & ~limits)))
 
 
 def warp_data(mj_model, jax_data: mjx.Data, num_envs: int) -> mjx.Data:
