@@ -129,3 +129,31 @@ def test_training_step_compiles_once():
     ts, rs, _ = ppo.training_step(ts, rs)
   assert ppo.rollout_step._cache_size() == 1
   assert ppo.update_step._cache_size() == 1
+
+
+def test_evaluator_compiles_after_the_update_programs(monkeypatch):
+  """The evaluator's background compile starts only once both halves of the update are
+  compiled (so a cold first update does not share the host with it), and the evaluations that
+  fell due meanwhile still run, at their own steps."""
+  events = []
+
+  class Recording(trainer._BackgroundCompile):  # pylint: disable=protected-access
+    def __init__(self, compile_fn):
+      self.index = sum(e[0] == "start" for e in events)
+      events.append(("start", self.index))
+      super().__init__(compile_fn)
+
+    def compiled(self):
+      events.append(("compiled", self.index))
+      return super().compiled()
+
+  monkeypatch.setattr(trainer, "_BackgroundCompile", Recording)
+  env = envs.make("point_mass_oracle", residual=True)
+  cfg = ppo_lib.make_config("bor", num_envs=4, num_minibatches=2, unroll_length=8,
+                            num_timesteps=64, num_evals=2, eval_episodes=4, eval_length=10,
+                            episode_length=20, **TINY)
+  result = trainer.train(env, cfg)
+  # Starts 0 and 1 are the rollout and the update; start 2 is the evaluator.
+  assert events.index(("start", 2)) > max(events.index(("compiled", 0)),
+                                          events.index(("compiled", 1)))
+  assert [m["eval/env_steps"] for m in result.metrics if "eval/env_steps" in m] == [0, 64]
