@@ -195,6 +195,30 @@ def test_oracle_torque_times_alpha_is_true_model_controller(env_beta1):
   assert float(s1.info["alpha"]) < 1.0  # β = 1: the efficiency is really compensated
 
 
+def test_paired_dynamics_are_the_true_and_the_nominal_pass(env_beta1):
+  """`dynamics_pair` (one forward pass vmapped over the true and the nominal model) gives the
+  numbers of two `dynamics` calls, in the order (true model at the true state, nominal model at
+  the base policy's view)."""
+  env, reset, _ = env_beta1
+  s = jax.tree.map(lambda x: x[0], reset(jax.random.split(jax.random.PRNGKey(7), 4), 1.0))
+  q_n, v_n = s.data.qpos.at[7:].add(0.05), s.data.qvel + 0.1
+
+  @jax.jit
+  def both(s):
+    p = s.info["model_params"]
+    paired = env.dynamics_pair(p, s.data, s.data.qpos, s.data.qvel, q_n, v_n)
+    apart = (env.dynamics(env.true_model(p), s.data, s.data.qpos, s.data.qvel),
+             env.dynamics(env.mjx_model, s.data, q_n, v_n))
+    return paired, apart
+
+  paired, apart = both(s)
+  for a, b in zip(jax.tree.leaves(paired), jax.tree.leaves(apart)):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
+  # The two halves are two models at two states: masses and joint angles both differ.
+  assert not np.allclose(np.asarray(paired[0].M), np.asarray(paired[1].M), rtol=1e-3)
+  assert not np.allclose(np.asarray(paired[0].qpos), np.asarray(paired[1].qpos))
+
+
 def test_reward_terms_match_table_iii():
   cfg = rewards.RewardConfig()
   e_dcm, e_foot, e_rot = jnp.array([0.03, 0.04, 0.0]), jnp.ones((2, 3)) * 0.01, jnp.array([0.1, 0, 0])
@@ -316,9 +340,18 @@ def test_mbc_sees_only_its_filtered_state_on_the_nominal_model(env_beta1, mbc_be
     made[id(dyn)] = (model is env.mjx_model, qpos is data.qpos)
     return dyn
 
+  pair = env.dynamics_pair  # the env's own (true, base) pass, one forward vmapped over both
+
+  def recording_pair(params, data, qpos, qvel, qpos_n, qvel_n):
+    dyn_true, dyn_base = pair(params, data, qpos, qvel, qpos_n, qvel_n)
+    made[id(dyn_true)] = (False, qpos is data.qpos)
+    made[id(dyn_base)] = (True, qpos_n is data.qpos)
+    return dyn_true, dyn_base
+
   planned, controlled = [], []
   plan, tick_controller = walking.WalkingController.plan, tick_lib.Tick.controller
   monkeypatch.setattr(env, "dynamics", recording_dynamics)
+  monkeypatch.setattr(env, "dynamics_pair", recording_pair)
   monkeypatch.setattr(walking.WalkingController, "plan",
                       lambda self, p, dyn, c, t: (planned.append(made[id(dyn)]),
                                                   plan(self, p, dyn, c, t))[1])

@@ -286,6 +286,21 @@ class BipedEnv:
     d = dynamics.forward_mjx(model, data.replace(qpos=qpos, qvel=qvel))
     return dynamics.from_mjx(model, d, self.walker.spec)
 
+  def dynamics_pair(self, params: randomize.ModelParams, data: mjx.Data, qpos, qvel, qpos_n,
+                    qvel_n) -> tuple:
+    """(dyn_true, dyn_base): the true model M′ (`params`) at the true state (qpos, qvel) and
+    the nominal model at the base policy's view (qpos_n, qvel_n), from one forward pass
+    vmapped over the pair. The two models differ only in `ModelParams`' fields, so the pass is
+    traced (and compiled) once rather than twice; the numbers are those of two `dynamics`
+    calls."""
+    nominal = randomize.nominal_params(self.mjx_model)
+    pair = jax.tree.map(lambda a, b: jnp.stack([a, b]), params, nominal)
+    models = randomize.apply_params(self.mjx_model, pair)
+    in_axes = (randomize.model_in_axes(self.mjx_model), None, 0, 0)
+    dyn = jax.vmap(self.dynamics, in_axes=in_axes)(
+        models, data, jnp.stack([qpos, qpos_n]), jnp.stack([qvel, qvel_n]))
+    return jax.tree.map(lambda x: x[0], dyn), jax.tree.map(lambda x: x[1], dyn)
+
   def physics(self, model: mjx.Model, data: mjx.Data, n_before: jax.Array):
     """`SUBSTEPS` MJX steps holding `data.ctrl`: (data, qpos, qvel), the state after substep
     `n_before` (the base policy's observation) beside the final one."""
@@ -331,10 +346,9 @@ class BipedEnv:
               if self.config.randomize_model else randomize.nominal_params(self.mjx_model))
     model = self.true_model(params)
     data = self.home_data(model)
-    dyn_true = self.dynamics(model, data, data.qpos, data.qvel)
-    planner = self.walker.init(dyn_true, 0.0)
     qpos_n, qvel_n = self.tick.observe(clock.k_noise, data.qpos, data.qvel, clock.beta)
-    dyn_base = self.dynamics(self.mjx_model, data, qpos_n, qvel_n)
+    dyn_true, dyn_base = self.dynamics_pair(params, data, data.qpos, data.qvel, qpos_n, qvel_n)
+    planner = self.walker.init(dyn_true, 0.0)
     zeros = jnp.zeros((self.action_size,))
     out = self.tick(clock, planner, dyn_true, dyn_base, params.pair_friction[:, 0], data.qpos,
                     data.qvel, qpos_n, qvel_n, zeros, zeros, zeros, jnp.bool_(True))
@@ -352,9 +366,9 @@ class BipedEnv:
     (MBC's filtered estimate)."""
     info = state.info
     finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
-    dyn_true = self.dynamics(model, data, data.qpos, data.qvel)
     qpos_n, qvel_n = self.tick.observe(clock.k_noise, q_obs, v_obs, clock.beta)
-    dyn_base = self.dynamics(self.mjx_model, data, qpos_n, qvel_n)
+    dyn_true, dyn_base = self.dynamics_pair(info["model_params"], data, data.qpos, data.qvel,
+                                            qpos_n, qvel_n)
     # A non-finite state must not leak: the episode ends here, on a clean standing state.
     data = data.where(~finite, self.home_data(model))
     out = self.tick(clock, info["planner"], dyn_true, dyn_base,
