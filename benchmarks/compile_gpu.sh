@@ -6,12 +6,12 @@
 #     costs at run time;
 #  2. `python -m train.run` at its GPU defaults twice into one fresh compilation cache: the
 #     printed time to the first update, cold and warm.
-#   OUT=/tmp/out [ROBOT=kangaroo] [FLAGS="default autotune0"] [NUM_ENVS=8192] \
+#   OUT=/tmp/out [ROBOT=kangaroo] [FLAGS="default parallel autotune0"] [NUM_ENVS=8192] \
 #     [TIMEOUT=200] bash benchmarks/compile_gpu.sh
 set -u
 OUT=${OUT:-/tmp/compile_gpu}
 ROBOT=${ROBOT:-kangaroo}
-FLAGS=${FLAGS:-"default autotune0"}
+FLAGS=${FLAGS:-"default parallel autotune0"}
 NUM_ENVS=${NUM_ENVS:-8192}
 TIMEOUT=${TIMEOUT:-200}
 mkdir -p "$OUT"
@@ -20,6 +20,8 @@ quiet() { grep -v "Failed to import"; }
 flags_of() {
   case "$1" in
     default) echo "" ;;
+    # LLVM's code generation split over the host's cores (off by default in XLA)
+    parallel) echo "--xla_gpu_enable_llvm_module_compilation_parallelism=true" ;;
     autotune0) echo "--xla_gpu_autotune_level=0" ;;  # no GEMM / convolution autotuning
     autotune1) echo "--xla_gpu_autotune_level=1" ;;
     notriton) echo "--xla_gpu_enable_triton_gemm=false" ;;
