@@ -7,7 +7,8 @@ Each configuration is one `python -m train.run --robot R --method bor ... --set 
 (the robot's `train.run` defaults on this backend, then the configuration's `--set`s) with
 `num_evals` evaluations of the mean action (128 episodes of the paper's 5 s protocol by default).
 The table gives, per run: the training throughput (median control steps/s over updates, compile
-excluded), the rollout / update split, the time to the first update (from the process start), and
+excluded), the rollout / update split, the time to the first update (from the trainer's start;
+the rows add `setup_s`, the env, controller and training setup before it), and
 the evaluation success at each evaluation against the training time spent until then (the
 updates' own time: compiling and evaluating are not counted), with the training time at which
 success first reached 80% and 95%.
@@ -63,6 +64,7 @@ def run(name: str, sets: List[str], args) -> Dict[str, Any]:
       "update_ms": 1e3 * _median([r["time/update_s"] for r in updates[1:]]),
       "compile_s": updates[0]["time/compile_s"] if updates else float("nan"),
       "first_update_s": updates[0]["time/wall_s"] if updates else float("nan"),
+      "setup_s": updates[0].get("time/setup_s", float("nan")) if updates else float("nan"),
       "eval_compile_s": next((r["time/first_eval_compile_s"] for r in rows
                               if "time/first_eval_compile_s" in r), float("nan")),
       "evals": [(round(t, 1), s, round(100 * v, 1)) for t, s, v in evals],

@@ -39,6 +39,16 @@ def test_trains_in_process_with_progress_fn_bar_and_export(tmp_path, capsys):
   printed = capsys.readouterr()
   assert "compiling the rollout and the update" in printed.out
   assert "first update after" in printed.out and "done: 64 steps" in printed.out
+  # The first update's row splits the time before it: setup (env, controller, training setup)
+  # apart from the trainer's compiling, both inside the printed total.
+  first = re.search(r"first update after ([\d.]+) s \(setup ([\d.]+) s, compiling ([\d.]+) s\)",
+                    printed.out)
+  assert first, printed.out
+  total, setup, compiling = map(float, first.groups())
+  row = next(r for r in _rows(out) if r.get("update") == 1)
+  assert 0.0 < row["time/setup_s"] < total and setup + compiling <= total + 0.1
+  assert row["time/setup_s"] == pytest.approx(setup, abs=0.06)
+  assert "time/setup_s" not in next(r for r in _rows(out) if r.get("update") == 2)
   # tqdm's bar, on stderr: the steps done of the total and its rate.
   assert "training: 100%" in printed.err, printed.err
   assert re.search(r"\b64(\.0)?/64(\.0)? \[", printed.err), printed.err

@@ -384,8 +384,11 @@ def train(robot: str = "kangaroo", method: Optional[str] = None, *, out: str,
   def on_update(step: int, metrics: Dict[str, float]) -> None:
     if is_main:
       if metrics.get("update") == first_update:
-        progress.log(f"first update after {time.perf_counter() - t_start:.1f} s (compiling "
-                     f"{metrics['time/compile_s']:.1f} s)")
+        # Setup (the env, the controller, the training setup, a checkpoint to resume) apart from
+        # the trainer's compiling (tracing or loading the programs, the envs' reset).
+        metrics = {**metrics, "time/setup_s": setup_s}
+        progress.log(f"first update after {time.perf_counter() - t_start:.1f} s (setup "
+                     f"{setup_s:.1f} s, compiling {metrics['time/compile_s']:.1f} s)")
       progress.update(step, metrics)
       progress.log(format_metrics(metrics))
       # NaN (no episode finished yet) is written as null, keeping each line strict JSON.
@@ -422,6 +425,7 @@ def train(robot: str = "kangaroo", method: Optional[str] = None, *, out: str,
   progress.log("compiling the rollout and the update"
                + (f" (a configuration compiled before loads from {cache})" if cache else "")
                + "...")
+  setup_s = time.perf_counter() - t_start
   try:
     result = trainer.train(env, cfg, initial_state=initial_state, progress_fn=on_update,
                            checkpoint_fn=save, ppo=ppo)
