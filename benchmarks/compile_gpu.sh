@@ -1,22 +1,24 @@
 #!/usr/bin/env bash
-# Compile time on one GPU (docs/results.md, "Training: time to the first update"):
-#  1. XLA flag sets against each other: `benchmarks/train_throughput.py` per set, each in its own
-#     process with no persistent cache, prints the env's and the training step's compile time
-#     beside the steady-state throughput, so that a flag that compiles faster is seen with what it
-#     costs at run time;
-#  2. `python -m train.run` at its GPU defaults twice into one fresh compilation cache: the
-#     printed time to the first update, cold and warm.
+# Time to the first update on one GPU (docs/results.md, "Training: time to the first update"):
+# `python -m train.run` at its GPU defaults,
+#  1. cold, once per XLA flag set, each in its own process into its own empty compilation cache:
+#     the printed time to the first update, its split (the first row's `time/*` keys) and the
+#     steady-state training steps/s of the later updates, so that a flag that compiles faster is
+#     seen with what it costs at run time;
+#  2. warm: the first flag set again into its cache (the evaluator's programs included: that
+#     run evaluates once, at its end).
 #   OUT=/tmp/out [ROBOT=kangaroo] [FLAGS="default parallel autotune0"] [NUM_ENVS=8192] \
-#     [TIMEOUT=200] bash benchmarks/compile_gpu.sh
+#     [UPDATES=4] [TIMEOUT=240] [SET="env.impl=warp"] bash benchmarks/compile_gpu.sh
 set -u
 OUT=${OUT:-/tmp/compile_gpu}
 ROBOT=${ROBOT:-kangaroo}
 FLAGS=${FLAGS:-"default parallel autotune0"}
 NUM_ENVS=${NUM_ENVS:-8192}
-TIMEOUT=${TIMEOUT:-200}
+UPDATES=${UPDATES:-4}
+TIMEOUT=${TIMEOUT:-240}
+SET=${SET:-}
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null
-quiet() { grep -v "Failed to import"; }
 flags_of() {
   case "$1" in
     default) echo "" ;;
@@ -28,19 +30,40 @@ flags_of() {
     *) echo "compile_gpu.sh: unknown flag set $1" >&2; return 1 ;;
   esac
 }
+sets=()
+for s in $SET; do sets+=(--set "$s"); done
+first=${FLAGS%% *}
+# One run: $1 flag set, $2 cold|warm, $3 evaluations.
+run() {
+  local flags
+  flags=$(flags_of "$1") || exit 1
+  echo "== $1 ($2): XLA_FLAGS=$flags"
+  XLA_FLAGS="$flags" timeout "$TIMEOUT" python3 -m train.run --robot "$ROBOT" \
+    --num-envs "$NUM_ENVS" --num-timesteps $((NUM_ENVS * 16 * UPDATES)) --out "$OUT/run_$1_$2" \
+    --overwrite --compile-cache "$OUT/cache_$1" --no-progress --set num_evals="$3" "${sets[@]}" \
+    2>&1 | grep "first update"
+  python3 - "$OUT/run_$1_$2/metrics.jsonl" "$1" "$2" <<'EOF' | tee -a "$OUT/compile_gpu.md"
+import json, statistics, sys
+rows = [json.loads(l) for l in open(sys.argv[1]) if l.strip()]
+ups = [r for r in rows if "update" in r]
+first = ups[0]
+g = lambda r, k: r.get(k) if r.get(k) is not None else float("nan")
+sps = statistics.median([r["steps_per_second"] for r in ups[1:]]) if len(ups) > 1 else float("nan")
+ev = next((r["time/first_eval_compile_s"] for r in rows if r.get("time/first_eval_compile_s")), None)
+print(f"| {sys.argv[2]} | {sys.argv[3]} | {g(first, 'time/wall_s'):.1f} | {g(first, 'time/setup_s'):.1f} | "
+      f"{g(first, 'time/init_s'):.1f} | {g(first, 'time/reset_s'):.1f} | "
+      f"{g(first, 'time/rollout_compile_s'):.1f} | {g(first, 'time/update_compile_s'):.1f} | "
+      f"{sps:,.0f} | {'-' if ev is None else f'{ev:.1f}'} |")
+EOF
+}
+rm -rf "$OUT"/cache_* "$OUT"/compile_gpu.md
+echo "| flags | cache | first update s | setup s | init s | reset s | rollout compile s | update compile s | training steps/s | evaluator compile s |" > "$OUT/compile_gpu.md"
+echo "|---|---|---|---|---|---|---|---|---|---|" >> "$OUT/compile_gpu.md"
 for f in $FLAGS; do
-  flags=$(flags_of "$f") || exit 1
-  echo "== XLA_FLAGS=$flags"
-  XLA_FLAGS="$flags" timeout "$TIMEOUT" python3 benchmarks/train_throughput.py --robot "$ROBOT" \
-    --num-envs "$NUM_ENVS" --updates 3 --out "$OUT/throughput_$f.md" 2>&1 | quiet | tail -3
+  # the first set compiles the evaluator too (one evaluation at the end), for the warm run
+  if [ "$f" = "$first" ]; then run "$f" cold 1; else run "$f" cold 0; fi
 done
-cache="$OUT/cache"
-rm -rf "$cache"
-for run in cold warm; do
-  echo "== train.run, $run cache"
-  timeout "$TIMEOUT" python3 -m train.run --robot "$ROBOT" --num-envs "$NUM_ENVS" \
-    --num-timesteps $((NUM_ENVS * 32)) --out "$OUT/run" --overwrite --compile-cache "$cache" \
-    2>&1 | quiet | grep "first update"
-done
-du -sh "$cache"
-rm -rf "$OUT/run" "$cache"
+run "$first" warm 1
+du -sh "$OUT/cache_$first"
+rm -rf "$OUT"/run_* "$OUT"/cache_*
+cat "$OUT/compile_gpu.md"

@@ -65,6 +65,9 @@ def run(name: str, sets: List[str], args) -> Dict[str, Any]:
       "compile_s": updates[0]["time/compile_s"] if updates else float("nan"),
       "first_update_s": updates[0]["time/wall_s"] if updates else float("nan"),
       "setup_s": updates[0].get("time/setup_s", float("nan")) if updates else float("nan"),
+      # the first update's split of compile_s (train.trainer)
+      **{k: updates[0].get(f"time/{k}", float("nan")) if updates else float("nan")
+         for k in ("init_s", "reset_s", "rollout_compile_s", "update_compile_s")},
       "eval_compile_s": next((r["time/first_eval_compile_s"] for r in rows
                               if "time/first_eval_compile_s" in r), float("nan")),
       "evals": [(round(t, 1), s, round(100 * v, 1)) for t, s, v in evals],

@@ -37,6 +37,24 @@ def test_enable_and_disable(tmp_path):
     jax.config.update("jax_compilation_cache_dir", before[1])
 
 
+def test_even_a_quick_compile_is_kept(tmp_path):
+  """A program that compiles in milliseconds (a training state's init, say) is written to the
+  cache too, so that a warm start compiles nothing."""
+  from jax.experimental.compilation_cache import compilation_cache as cc  # pylint: disable=import-outside-toplevel
+  before = (jax.config.jax_enable_compilation_cache, jax.config.jax_compilation_cache_dir,
+            jax.config.jax_persistent_cache_min_compile_time_secs)
+  try:
+    cc.reset_cache()
+    run.enable_compile_cache(str(tmp_path / "c"))
+    jax.jit(lambda x: x * 3.0 + 0.25)(jax.numpy.arange(7.0)).block_until_ready()
+    assert os.listdir(tmp_path / "c")
+  finally:
+    jax.config.update("jax_enable_compilation_cache", before[0])
+    jax.config.update("jax_compilation_cache_dir", before[1])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", before[2])
+    cc.reset_cache()
+
+
 def test_unwritable_cache_folder_is_a_one_line_error(tmp_path):
   blocker = tmp_path / "file"
   blocker.write_text("")

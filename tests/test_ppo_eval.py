@@ -131,10 +131,11 @@ def test_training_step_compiles_once():
   assert ppo.update_step._cache_size() == 1
 
 
-def test_evaluator_compiles_after_the_update_programs(monkeypatch):
+def test_evaluator_compiles_after_the_first_update(monkeypatch):
   """The evaluator's background compile starts only once both halves of the update are
-  compiled (so a cold first update does not share the host with it), and the evaluations that
-  fell due meanwhile still run, at their own steps."""
+  compiled and the first update has run (so that neither a cold compile nor a warm load shares
+  the first update's time), and the evaluations that fell due meanwhile still run, at their own
+  steps. The first update's row splits the time to it."""
   events = []
 
   class Recording(trainer._BackgroundCompile):  # pylint: disable=protected-access
@@ -152,8 +153,16 @@ def test_evaluator_compiles_after_the_update_programs(monkeypatch):
   cfg = ppo_lib.make_config("bor", num_envs=4, num_minibatches=2, unroll_length=8,
                             num_timesteps=64, num_evals=2, eval_episodes=4, eval_length=10,
                             episode_length=20, **TINY)
-  result = trainer.train(env, cfg)
+  result = trainer.train(env, cfg,
+                         progress_fn=lambda step, m: events.append(("progress", m.get("update"))))
   # Starts 0 and 1 are the rollout and the update; start 2 is the evaluator.
   assert events.index(("start", 2)) > max(events.index(("compiled", 0)),
                                           events.index(("compiled", 1)))
+  # The first update's row is reported before the evaluator starts (it ran without it).
+  assert events.index(("progress", 1)) < events.index(("start", 2))
+  first = next(m for m in result.metrics if m.get("update") == 1)
+  parts = [first[k] for k in ("time/init_s", "time/reset_s", "time/rollout_compile_s",
+                              "time/update_compile_s")]
+  assert all(0 <= p <= first["time/compile_s"] for p in parts), parts
+  assert not any("time/init_s" in m for m in result.metrics if m.get("update") != 1)
   assert [m["eval/env_steps"] for m in result.metrics if "eval/env_steps" in m] == [0, 64]

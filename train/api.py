@@ -92,8 +92,10 @@ def enable_compile_cache(path: Optional[str]) -> None:
     raise TrainError(f"--compile-cache {path}: {e.strerror}") from None
   jax.config.update("jax_enable_compilation_cache", True)
   jax.config.update("jax_compilation_cache_dir", path)
-  # Cache every program that took a second or more to compile (JAX's default), at any size.
+  # Cache every program, however small and quick to compile (as MuJoCo Playground does): a warm
+  # start then compiles nothing, the training state's init and the envs' reset included.
   jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 
 
 def default_config(robot: str, method: str, overrides: Dict[str, Any]) -> ppo_lib.PPOConfig:

@@ -1,11 +1,14 @@
 """The training loop: PPO updates, evaluations, checkpoints (Brax's `ppo.train` counterpart).
 
 `train(env, cfg)` compiles the two halves of an update (`PPO.rollout_step`, `PPO.update_step`)
-ahead of time, side by side, and the evaluator in the background while training runs, so that
-neither the first update nor the throughput waits for it. Every update's metrics carry its timing:
-`time/rollout_s` (env steps and policy forward passes), `time/update_s` (GAE, the epochs of SGD,
-Adam, the normalizer), `time/training_s` (the updates' own time so far), `time/compile_s` (to the
-first update) and `time/wall_s` (since `train` started). `steps_per_second` counts training only.
+ahead of time, side by side, and the evaluator in the background from the first update on, so
+that neither the first update nor the throughput waits for it. Every update's metrics carry its
+timing: `time/rollout_s` (env steps and policy forward passes), `time/update_s` (GAE, the epochs
+of SGD, Adam, the normalizer), `time/training_s` (the updates' own time so far), `time/compile_s`
+(to the first update) and `time/wall_s` (since `train` started). `steps_per_second` counts
+training only. The first update's row also splits `time/compile_s`: `time/init_s` (the training
+state), `time/reset_s` (the envs' reset, its compile or load included) and
+`time/rollout_compile_s` / `time/update_compile_s` (each half's compile or load, side by side).
 """
 
 from __future__ import annotations
@@ -94,6 +97,7 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
   t_start = time.perf_counter()
   ts = (ppo.place(initial_state) if initial_state is not None
         else ppo.init(jax.random.PRNGKey(cfg.seed)))
+  init_s = time.perf_counter() - t_start
   reset_key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), int(ts.update_steps))
   # The two halves of an update compile ahead of time, side by side and beside the envs' reset
   # (XLA compiles off the GIL); on one device from the reset's shapes, before it has run.
@@ -102,10 +106,14 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
     key = traces.run_key(ppo_lib.config_to_dict(cfg), env)
     reset = traces.Program(jax.jit(ppo.reset), (reset_key,), "reset", traces.folder(), key)
     compiles = start_compiles(ppo, ts, reset.out_shape, key)
-    rs = ppo.place(reset.compile()(reset_key))
+    t_reset = time.perf_counter()
+    rs = jax.block_until_ready(ppo.place(reset.compile()(reset_key)))
+    reset_s = time.perf_counter() - t_reset
   else:
     key = None  # data-parallel programs are traced every run
-    rs = ppo.reset(reset_key)
+    t_reset = time.perf_counter()
+    rs = jax.block_until_ready(ppo.reset(reset_key))
+    reset_s = time.perf_counter() - t_reset
     compiles = start_compiles(ppo, ts, rs)
   tracker = EpisodeTracker()
   history = []
@@ -128,16 +136,25 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
 
   rollout_c, update_c = (c.compiled() for c in compiles)
   compile_s = time.perf_counter() - t_start
-  # The evaluator compiles in the background while training runs, started once the update's
-  # programs are ready so that its compile does not share the host with theirs; evaluations
-  # that fall due before it is ready wait in `pending` (with the parameters of their step) and
-  # run as soon as it is, so neither the first update nor the training throughput waits for it.
-  if marks:
+  # How the time to the first update splits (its row only): the training state's init, the
+  # envs' reset, and each half's compile or load (side by side, so they overlap).
+  first_row = {"time/init_s": init_s, "time/reset_s": reset_s,
+               "time/rollout_compile_s": compiles[0].compile_s,
+               "time/update_compile_s": compiles[1].compile_s}
+
+  # The evaluator compiles in the background while training runs, started once the first
+  # update has run, so that neither its compile (cold) nor its load from the persistent cache
+  # (warm: loading programs onto the GPU stalls the kernels running beside it) shares the first
+  # update's time; evaluations that fall due before it is ready wait in `pending` (with the
+  # parameters of their step) and run as soon as it is, so neither the first update nor the
+  # training throughput waits for it.
+  def start_evaluator():
     evaluate_fn = make_training_evaluator(env, ppo.networks, cfg)
     eval_args = ((ts.acting_policy, ts.normalizer), eval_key)
     # Traced (or loaded from disk) on the compile's own thread.
-    evaluator = _BackgroundCompile(lambda: traces.Program(
+    return _BackgroundCompile(lambda: traces.Program(
         evaluate_fn, eval_args, "evaluator", traces.folder(), key).compile())
+
   if marks and marks[0] == 0:
     marks.pop(0)
     pending.append((ts.acting_policy, ts.normalizer, int(ts.env_steps)))
@@ -160,11 +177,16 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
     metrics["time/update_s"] = t2 - t1
     metrics["time/training_s"] = train_s
     metrics["time/compile_s"] = compile_s
+    if first_row:
+      metrics.update(first_row)
+      first_row = None
     if marks and steps >= marks[0]:  # the last mark is num_timesteps: the final update evaluates
       marks = [m for m in marks if m > steps]
       pending.append((ts.acting_policy, ts.normalizer, steps))
     last = steps >= cfg.num_timesteps
-    while pending and (last or evaluator.ready()):
+    if last and pending and evaluator is None:  # a one-update run
+      evaluator = start_evaluator()
+    while pending and evaluator is not None and (last or evaluator.ready()):
       out = evaluate(*pending.pop(0))
       if out["eval/env_steps"] == steps:
         metrics.update(out)
@@ -177,6 +199,8 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
     history.append(metrics)
     if progress_fn is not None:
       progress_fn(steps, metrics)
+    if evaluator is None and (pending or marks):
+      evaluator = start_evaluator()
     bad = {k: v for k, v in metrics.items() if k.startswith("loss/") and not math.isfinite(v)}
     if bad:
       raise NonFiniteLossError(
@@ -186,6 +210,7 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
       checkpoint_fn(ts)
       last_saved = int(ts.update_steps)
   if pending:  # no update ran (already at num_timesteps)
+    evaluator = evaluator or start_evaluator()
     for p in pending:
       out = evaluate(*p)
       out["env_steps"] = out["eval/env_steps"]
