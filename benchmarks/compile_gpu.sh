@@ -5,10 +5,11 @@
 #     the printed time to the first update, its split (the first row's `time/*` keys) and the
 #     steady-state training steps/s of the later updates, so that a flag that compiles faster is
 #     seen with what it costs at run time;
-#  2. warm: the first flag set again into its cache (the evaluator's programs included: that
-#     run evaluates once, at its end).
+#  2. warm: the first flag set again into its cache.
+# EVALS=1 has the first flag set's runs evaluate once, at their end (the cold one then waits for
+# the evaluator's compile; the warm one loads it beside its second update).
 #   OUT=/tmp/out [ROBOT=kangaroo] [FLAGS="default parallel autotune0"] [NUM_ENVS=8192] \
-#     [UPDATES=4] [TIMEOUT=240] [SET="env.impl=warp"] bash benchmarks/compile_gpu.sh
+#     [UPDATES=4] [TIMEOUT=240] [EVALS=0] [SET="env.impl=warp"] bash benchmarks/compile_gpu.sh
 set -u
 OUT=${OUT:-/tmp/compile_gpu}
 ROBOT=${ROBOT:-kangaroo}
@@ -17,6 +18,7 @@ NUM_ENVS=${NUM_ENVS:-8192}
 UPDATES=${UPDATES:-4}
 TIMEOUT=${TIMEOUT:-240}
 SET=${SET:-}
+EVALS=${EVALS:-0}
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null
 flags_of() {
@@ -60,10 +62,9 @@ rm -rf "$OUT"/cache_* "$OUT"/compile_gpu.md
 echo "| flags | cache | first update s | setup s | init s | reset s | rollout compile s | update compile s | training steps/s | evaluator compile s |" > "$OUT/compile_gpu.md"
 echo "|---|---|---|---|---|---|---|---|---|---|" >> "$OUT/compile_gpu.md"
 for f in $FLAGS; do
-  # the first set compiles the evaluator too (one evaluation at the end), for the warm run
-  if [ "$f" = "$first" ]; then run "$f" cold 1; else run "$f" cold 0; fi
+  if [ "$f" = "$first" ]; then run "$f" cold "$EVALS"; else run "$f" cold 0; fi
 done
-run "$first" warm 1
+run "$first" warm "$EVALS"
 du -sh "$OUT/cache_$first"
 rm -rf "$OUT"/run_* "$OUT"/cache_*
 cat "$OUT/compile_gpu.md"
