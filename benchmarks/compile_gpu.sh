@@ -8,12 +8,12 @@
 #  2. warm: the first flag set again into its cache.
 # EVALS=1 has the first flag set's runs evaluate once, at their end (the cold one then waits for
 # the evaluator's compile; the warm one loads it beside its second update).
-#   OUT=/tmp/out [ROBOT=kangaroo] [FLAGS="default parallel autotune0"] [NUM_ENVS=8192] \
+#   OUT=/tmp/out [ROBOT=kangaroo] [FLAGS="default autotune0"] [NUM_ENVS=8192] \
 #     [UPDATES=4] [TIMEOUT=240] [EVALS=0] [SET="env.impl=warp"] bash benchmarks/compile_gpu.sh
 set -u
 OUT=${OUT:-/tmp/compile_gpu}
 ROBOT=${ROBOT:-kangaroo}
-FLAGS=${FLAGS:-"default parallel autotune0"}
+FLAGS=${FLAGS:-"default autotune0"}
 NUM_ENVS=${NUM_ENVS:-8192}
 UPDATES=${UPDATES:-4}
 TIMEOUT=${TIMEOUT:-240}
@@ -24,8 +24,6 @@ nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null
 flags_of() {
   case "$1" in
     default) echo "" ;;
-    # LLVM's code generation split over the host's cores (off by default in XLA)
-    parallel) echo "--xla_gpu_enable_llvm_module_compilation_parallelism=true" ;;
     autotune0) echo "--xla_gpu_autotune_level=0" ;;  # no GEMM / convolution autotuning
     autotune1) echo "--xla_gpu_autotune_level=1" ;;
     notriton) echo "--xla_gpu_enable_triton_gemm=false" ;;

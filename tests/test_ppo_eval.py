@@ -139,13 +139,12 @@ def test_evaluator_compiles_after_the_first_update(monkeypatch):
   events = []
 
   class Recording(trainer._BackgroundCompile):  # pylint: disable=protected-access
-    def __init__(self, compile_fn):
-      self.index = sum(e[0] == "start" for e in events)
-      events.append(("start", self.index))
-      super().__init__(compile_fn)
+    def __init__(self, compile_fn, name=""):
+      events.append(("start", name))
+      super().__init__(compile_fn, name)
 
     def compiled(self):
-      events.append(("compiled", self.index))
+      events.append(("compiled", self.name))
       return super().compiled()
 
   monkeypatch.setattr(trainer, "_BackgroundCompile", Recording)
@@ -155,11 +154,12 @@ def test_evaluator_compiles_after_the_first_update(monkeypatch):
                             episode_length=20, **TINY)
   result = trainer.train(env, cfg,
                          progress_fn=lambda step, m: events.append(("progress", m.get("update"))))
-  # Starts 0 and 1 are the rollout and the update; start 2 is the evaluator.
-  assert events.index(("start", 2)) > max(events.index(("compiled", 0)),
-                                          events.index(("compiled", 1)))
+  assert events.index(("start", "evaluator")) > max(events.index(("compiled", "rollout_step")),
+                                                    events.index(("compiled", "update_step")))
+  # The fresh state initializes beside the programs' traces and compiles.
+  assert events.index(("start", "init")) < events.index(("start", "rollout_step"))
   # The first update's row is reported before the evaluator starts (it ran without it).
-  assert events.index(("progress", 1)) < events.index(("start", 2))
+  assert events.index(("progress", 1)) < events.index(("start", "evaluator"))
   first = next(m for m in result.metrics if m.get("update") == 1)
   parts = [first[k] for k in ("time/init_s", "time/reset_s", "time/rollout_compile_s",
                               "time/update_compile_s")]

@@ -7,7 +7,7 @@ timing: `time/rollout_s` (env steps and policy forward passes), `time/update_s` 
 of SGD, Adam, the normalizer), `time/training_s` (the updates' own time so far), `time/compile_s`
 (to the first update) and `time/wall_s` (since `train` started). `steps_per_second` counts
 training only. The first update's row also splits `time/compile_s`: `time/init_s` (the training
-state), `time/reset_s` (the envs' reset, its compile or load included) and
+state's compile and init; on one device, on its own thread beside the traces), `time/reset_s` (the envs' reset, its compile or load included) and
 `time/rollout_compile_s` / `time/update_compile_s` (each half's compile or load, side by side).
 """
 
@@ -95,10 +95,22 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
   """
   ppo = ppo or ppo_lib.make_ppo(env, cfg)
   t_start = time.perf_counter()
-  ts = (ppo.place(initial_state) if initial_state is not None
-        else ppo.init(jax.random.PRNGKey(cfg.seed)))
-  init_s = time.perf_counter() - t_start
-  reset_key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), int(ts.update_steps))
+  if initial_state is not None:
+    ts = ppo.place(initial_state)
+    init_s = time.perf_counter() - t_start
+  elif ppo.mesh is None:
+    # A fresh state is compiled and initialized on its own thread (11 s cold on an H100 host),
+    # while the programs below are traced and compiled from its shapes.
+    init_key = jax.random.PRNGKey(cfg.seed)
+    initializing = _BackgroundCompile(lambda: jax.block_until_ready(ppo.init(init_key)),
+                                      "init")
+    ts = jax.eval_shape(ppo.init, init_key)
+  else:
+    ts = ppo.init(jax.random.PRNGKey(cfg.seed))
+    init_s = time.perf_counter() - t_start
+  # (A fresh state's update_steps is 0.)
+  reset_key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1),
+                                 int(ts.update_steps) if initial_state is not None else 0)
   # The two halves of an update compile ahead of time, side by side and beside the envs' reset
   # (XLA compiles off the GIL); on one device from the reset's shapes, before it has run.
   if ppo.mesh is None:
@@ -109,6 +121,9 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
     t_reset = time.perf_counter()
     rs = jax.block_until_ready(ppo.place(reset.compile()(reset_key)))
     reset_s = time.perf_counter() - t_reset
+    if initial_state is None:
+      ts = initializing.compiled()
+      init_s = initializing.compile_s
   else:
     key = None  # data-parallel programs are traced every run
     t_reset = time.perf_counter()
@@ -153,7 +168,7 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
     eval_args = ((ts.acting_policy, ts.normalizer), eval_key)
     # Traced (or loaded from disk) on the compile's own thread.
     return _BackgroundCompile(lambda: traces.Program(
-        evaluate_fn, eval_args, "evaluator", traces.folder(), key).compile())
+        evaluate_fn, eval_args, "evaluator", traces.folder(), key).compile(), "evaluator")
 
   if marks and marks[0] == 0:
     marks.pop(0)
@@ -225,7 +240,8 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
 class _BackgroundCompile:
   """Runs `compile_fn()` (a compile, returning the compiled program) on a daemon thread."""
 
-  def __init__(self, compile_fn: Callable[[], Callable]):
+  def __init__(self, compile_fn: Callable[[], Callable], name: str = ""):
+    self.name = name
     self.compile_s = float("nan")
     self._result = None
     self._error = None
@@ -259,11 +275,11 @@ def start_compiles(ppo: ppo_lib.PPO, ts: ppo_lib.TrainingState, rs: ppo_lib.Roll
   folder = traces.folder() if trace_key is not None else None
   rollout = traces.Program(ppo.rollout_step, (ts, rs), "rollout_step", folder, trace_key)
   # XLA compiles off the GIL: the update's trace runs meanwhile.
-  rollout_compile = _BackgroundCompile(rollout.compile)
+  rollout_compile = _BackgroundCompile(rollout.compile, "rollout_step")
   rollout_shape = rollout.out_shape
   update = traces.Program(ppo.update_step, (ts, rollout_shape[0], rollout_shape[2]),
                           "update_step", folder, trace_key)
-  return rollout_compile, _BackgroundCompile(update.compile)
+  return rollout_compile, _BackgroundCompile(update.compile, "update_step")
 
 
 def compile_steps(ppo: ppo_lib.PPO, ts: ppo_lib.TrainingState, rs: ppo_lib.RolloutState):
