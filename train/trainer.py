@@ -7,8 +7,9 @@ timing: `time/rollout_s` (env steps and policy forward passes), `time/update_s` 
 of SGD, Adam, the normalizer), `time/training_s` (the updates' own time so far), `time/compile_s`
 (to the first update) and `time/wall_s` (since `train` started). `steps_per_second` counts
 training only. The first update's row also splits `time/compile_s`: `time/init_s` (the training
-state's compile and init; on one device, on its own thread beside the traces), `time/reset_s` (the envs' reset, its compile or load included) and
-`time/rollout_compile_s` / `time/update_compile_s` (each half's compile or load, side by side).
+state's compile and init; on one device, on its own thread beside the traces), `time/reset_s`
+(the envs' reset, its compile or load included) and `time/rollout_compile_s` /
+`time/update_compile_s` (each half's compile or load, side by side).
 """
 
 from __future__ import annotations
@@ -159,8 +160,8 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
 
   # The evaluator compiles in the background while training runs, started once the first
   # update has run, so that neither its compile (cold) nor its load from the persistent cache
-  # (warm: loading programs onto the GPU stalls the kernels running beside it) shares the first
-  # update's time; evaluations that fall due before it is ready wait in `pending` (with the
+  # (warm; beside the first update, it made that update 10 s longer on an H100) shares the
+  # first update's time; evaluations that fall due before it is ready wait in `pending` (with the
   # parameters of their step) and run as soon as it is, so neither the first update nor the
   # training throughput waits for it.
   def start_evaluator():
