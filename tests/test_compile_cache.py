@@ -40,7 +40,8 @@ def test_enable_and_disable(tmp_path):
 def test_even_a_quick_compile_is_kept(tmp_path):
   """A program that compiles in milliseconds (a training state's init, say) is written to the
   cache too, so that a warm start compiles nothing."""
-  from jax.experimental.compilation_cache import compilation_cache as cc  # pylint: disable=import-outside-toplevel
+  # pylint: disable-next=import-outside-toplevel
+  from jax.experimental.compilation_cache import compilation_cache as cc
   before = (jax.config.jax_enable_compilation_cache, jax.config.jax_compilation_cache_dir,
             jax.config.jax_persistent_cache_min_compile_time_secs)
   try:
