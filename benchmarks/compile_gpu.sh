@@ -42,18 +42,14 @@ run() {
     --num-envs "$NUM_ENVS" --num-timesteps $((NUM_ENVS * 16 * UPDATES)) --out "$OUT/run_$1_$2" \
     --overwrite --compile-cache "$OUT/cache_$1" --no-progress --set num_evals="$3" "${sets[@]}" \
     2>&1 | grep "first update"
-  python3 - "$OUT/run_$1_$2/metrics.jsonl" "$1" "$2" <<'EOF' | tee -a "$OUT/compile_gpu.md"
-import json, statistics, sys
-rows = [json.loads(l) for l in open(sys.argv[1]) if l.strip()]
-ups = [r for r in rows if "update" in r]
-first = ups[0]
-g = lambda r, k: r.get(k) if r.get(k) is not None else float("nan")
-sps = statistics.median([r["steps_per_second"] for r in ups[1:]]) if len(ups) > 1 else float("nan")
-ev = next((r["time/first_eval_compile_s"] for r in rows if r.get("time/first_eval_compile_s")), None)
-print(f"| {sys.argv[2]} | {sys.argv[3]} | {g(first, 'time/wall_s'):.1f} | {g(first, 'time/setup_s'):.1f} | "
-      f"{g(first, 'time/init_s'):.1f} | {g(first, 'time/reset_s'):.1f} | "
-      f"{g(first, 'time/rollout_compile_s'):.1f} | {g(first, 'time/update_compile_s'):.1f} | "
-      f"{sps:,.0f} | {'-' if ev is None else f'{ev:.1f}'} |")
+  python3 - "$OUT/run_$1_$2" "$1" "$2" <<'EOF' | tee -a "$OUT/compile_gpu.md"
+import sys
+sys.path.insert(0, "benchmarks")
+from time_to_success import summarize
+r = summarize(sys.argv[1])
+print(f"| {sys.argv[2]} | {sys.argv[3]} | {r['first_update_s']:.1f} | {r['setup_s']:.1f} | "
+      f"{r['init_s']:.1f} | {r['reset_s']:.1f} | {r['rollout_compile_s']:.1f} | "
+      f"{r['update_compile_s']:.1f} | {r['steps_per_s']:,.0f} | {r['eval_compile_s']:.1f} |")
 EOF
 }
 rm -rf "$OUT"/cache_* "$OUT"/compile_gpu.md

@@ -40,6 +40,14 @@ def run(name: str, sets: List[str], args) -> Dict[str, Any]:
     except subprocess.TimeoutExpired:
       rc = "timeout"
   wall = time.perf_counter() - t0
+  return {"name": name, "rc": rc, "wall_s": wall, "sets": sets, **summarize(out)}
+
+
+def summarize(out: str) -> Dict[str, Any]:
+  """A `train.run` folder's figures: its config, the steady-state throughput and rollout /
+  update split (the updates after the first), the first update's times and their split, the
+  evaluator's compile, and the evaluations against training time (with the first times at 80%
+  and 95%). Also used by `benchmarks/compile_gpu.sh`."""
   rows = []
   path = os.path.join(out, "metrics.jsonl")
   if os.path.exists(path):
@@ -55,7 +63,6 @@ def run(name: str, sets: List[str], args) -> Dict[str, Any]:
   if os.path.exists(os.path.join(out, "config.json")):
     cfg = json.load(open(os.path.join(out, "config.json")))
   return {
-      "name": name, "rc": rc, "wall_s": wall, "sets": sets,
       "num_envs": cfg.get("num_envs"), "unroll": cfg.get("unroll_length"),
       "minibatches": cfg.get("num_minibatches"), "epochs": cfg.get("num_updates_per_batch"),
       "lr": cfg.get("learning_rate"),
