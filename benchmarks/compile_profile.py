@@ -1,0 +1,124 @@
+"""Where an env program's compile goes: XLA's phases, from a profiler trace of one cold compile.
+
+Lowers `jax.vmap(env.reset)` and `jax.vmap(env.step)` of a `BipedEnv` at a batch, then compiles
+each alone (no persistent cache, one after the other) under `jax.profiler`, and prints, per
+program, its compile wall time and the compiler's named phases that took longest (inclusive
+times; phases nest, so they overlap, and a phase run by several threads sums their times):
+HLO passes, autotuning, LLVM and PTX code generation. `--parts` adds the step's pieces (the
+physics' substeps, the two dynamics, the planner, one WBC QP), each compiled apart.
+
+  XLA_FLAGS=... python benchmarks/compile_profile.py --robot kangaroo --num-envs 8192 \
+      [--parts] [--top 25] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import os
+import sys
+import tempfile
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def phases(trace_dir: str) -> collections.Counter:
+  """Total duration (s) of each named complete event of the trace in `trace_dir`."""
+  files = sorted(glob.glob(os.path.join(trace_dir, "**", "*.json.gz"), recursive=True))
+  if not files:
+    raise RuntimeError(f"no perfetto trace under {trace_dir}")
+  with gzip.open(files[-1]) as f:
+    trace = json.load(f)
+  events = trace["traceEvents"] if isinstance(trace, dict) else trace
+  total = collections.Counter()
+  for e in events:
+    name = e.get("name", "")
+    # Python frames and the dispatcher's wrapper spans say nothing about XLA's phases.
+    if e.get("ph") == "X" and not name.startswith("$") and name != "TaskDispatcher::dispatch":
+      total[name] += e.get("dur", 0) / 1e6
+  return total
+
+
+def profile_compile(name: str, lowered, top: int) -> dict:
+  import jax
+  trace_dir = tempfile.mkdtemp(prefix=f"compile_{name}_")
+  jax.profiler.start_trace(trace_dir, create_perfetto_trace=True)
+  t0 = time.perf_counter()
+  compiled = lowered.compile()
+  wall = time.perf_counter() - t0
+  jax.profiler.stop_trace()
+  total = phases(trace_dir)
+  row = {"program": name, "compile_s": round(wall, 2),
+         "hlo_lines": lowered.as_text().count("\n"),
+         "optimized_lines": compiled.as_text().count("\n"),
+         "phases": {k: round(v, 2) for k, v in total.most_common(top)}}
+  print(f"\n## {name}: compiled in {wall:.1f} s ({row['hlo_lines']:,} lines lowered, "
+        f"{row['optimized_lines']:,} optimized)\n", flush=True)
+  print("| phase | s |\n|---|---|")
+  for k, v in total.most_common(top):
+    print(f"| {k[:90]} | {v:.2f} |")
+  sys.stdout.flush()
+  return row
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  p.add_argument("--robot", default="kangaroo")
+  p.add_argument("--num-envs", type=int, default=8192)
+  p.add_argument("--parts", action="store_true", help="also compile the step's pieces apart")
+  p.add_argument("--top", type=int, default=25)
+  p.add_argument("--json", default=None, help="append the rows to this JSON-lines file")
+  args = p.parse_args(argv)
+  if args.num_envs < 1:
+    p.error("--num-envs must be at least 1")
+
+  import jax
+  import jax.numpy as jnp
+  jax.config.update("jax_enable_compilation_cache", False)
+  from train.envs import biped
+
+  env = biped.BipedEnv(args.robot)
+  print(f"{jax.devices()[0].device_kind}, {args.robot}, {args.num_envs} envs, "
+        f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
+  keys = jax.random.split(jax.random.PRNGKey(0), args.num_envs)
+  reset = jax.jit(jax.vmap(env.reset)).lower(keys)
+  state = jax.eval_shape(jax.vmap(env.reset), keys)
+  action = jax.ShapeDtypeStruct((args.num_envs, env.action_size), jnp.float32)
+  programs = [("reset", reset), ("step", jax.jit(jax.vmap(env.step)).lower(state, action))]
+  if args.parts:
+    hold = jax.numpy.int32(2)
+
+    def physics(s):
+      return env.physics(env.true_physics_model(s.info["model_params"]), s.data, hold)
+
+    def dynamics(s):
+      d = s.data
+      return env.dynamics_pair(s.info["model_params"], d, d.qpos, d.qvel, d.qpos, d.qvel)
+
+    dyn_true, dyn_base = jax.eval_shape(jax.vmap(dynamics), state)
+
+    def plan(s, dyn):
+      return env.walker.plan(s.info["planner"], dyn, s.info["command"], s.info["time"])
+
+    _, refs = jax.eval_shape(jax.vmap(plan), state, dyn_true)
+    qp = lambda dyn, refs: env.tick.controller(dyn, refs, None)
+    programs += [("physics", jax.jit(jax.vmap(physics)).lower(state)),
+                 ("dynamics_pair", jax.jit(jax.vmap(dynamics)).lower(state)),
+                 ("planner", jax.jit(jax.vmap(plan)).lower(state, dyn_true)),
+                 ("wbc_qp", jax.jit(jax.vmap(qp)).lower(dyn_base, refs))]
+  rows = [profile_compile(name, lowered, args.top) for name, lowered in programs]
+  if args.json:
+    with open(args.json, "a") as f:
+      for r in rows:
+        f.write(json.dumps({"device": jax.devices()[0].device_kind, "robot": args.robot,
+                            "num_envs": args.num_envs,
+                            "xla_flags": os.environ.get("XLA_FLAGS", ""), **r}) + "\n")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
