@@ -47,13 +47,14 @@ import sys
 sys.path.insert(0, "benchmarks")
 from time_to_success import summarize
 r = summarize(sys.argv[1])
-print(f"| {sys.argv[2]} | {sys.argv[3]} | {r['first_update_s']:.1f} | {r['setup_s']:.1f} | "
+print(f"| {sys.argv[2]} | {sys.argv[3]} | {r['first_update_s']:.1f} | {r['setup_s']:.1f} "
+      f"({r['setup_backend_s']:.1f} + {r['setup_env_s']:.1f} + {r['setup_ppo_s']:.1f}) | "
       f"{r['init_s']:.1f} | {r['reset_s']:.1f} | {r['rollout_compile_s']:.1f} | "
       f"{r['update_compile_s']:.1f} | {r['steps_per_s']:,.0f} | {r['eval_compile_s']:.1f} |")
 EOF
 }
 rm -rf "$OUT"/cache_* "$OUT"/compile_gpu.md
-echo "| flags | cache | first update s | setup s | init s | reset s | rollout compile s | update compile s | training steps/s | evaluator compile s |" > "$OUT/compile_gpu.md"
+echo "| flags | cache | first update s | setup s (backend + env + training) | init s | reset s | rollout compile s | update compile s | training steps/s | evaluator compile s |" > "$OUT/compile_gpu.md"
 echo "|---|---|---|---|---|---|---|---|---|---|" >> "$OUT/compile_gpu.md"
 for f in $FLAGS; do
   if [ "$f" = "$first" ]; then run "$f" cold "$EVALS"; else run "$f" cold 0; fi

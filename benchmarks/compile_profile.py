@@ -5,7 +5,9 @@ each alone (no persistent cache, one after the other) under `jax.profiler`, and 
 program, its compile wall time and the compiler's named phases that took longest (inclusive
 times; phases nest, so they overlap, and a phase run by several threads sums their times):
 HLO passes, autotuning, LLVM and PTX code generation. `--parts` adds the step's pieces (the
-physics' substeps, the two dynamics, the planner, one WBC QP), each compiled apart.
+physics' substeps, the two dynamics, the planner, one WBC QP), each compiled apart. The compiled
+step then runs `--steps` times from the reset's state, so that a flag set that compiles faster is
+seen with what it costs at run time.
 
   XLA_FLAGS=... python benchmarks/compile_profile.py --robot kangaroo --num-envs 8192 \
       [--parts] [--top 25] [--json FILE]
@@ -43,7 +45,8 @@ def phases(trace_dir: str) -> collections.Counter:
   return total
 
 
-def profile_compile(name: str, lowered, top: int) -> dict:
+def profile_compile(name: str, lowered, top: int):
+  """(row, compiled) of one cold compile of `lowered` under the profiler."""
   import jax
   trace_dir = tempfile.mkdtemp(prefix=f"compile_{name}_")
   jax.profiler.start_trace(trace_dir, create_perfetto_trace=True)
@@ -62,7 +65,20 @@ def profile_compile(name: str, lowered, top: int) -> dict:
   for k, v in total.most_common(top):
     print(f"| {k[:90]} | {v:.2f} |")
   sys.stdout.flush()
-  return row
+  return row, compiled
+
+
+def time_steps(step, state, action, steps: int) -> float:
+  """Seconds per call of the compiled `step`, over `steps` calls after two unmeasured ones."""
+  import jax
+  for _ in range(2):
+    state = step(state, action)
+  jax.block_until_ready(state)
+  t0 = time.perf_counter()
+  for _ in range(steps):
+    state = step(state, action)
+  jax.block_until_ready(state)
+  return (time.perf_counter() - t0) / steps
 
 
 def main(argv=None) -> int:
@@ -71,6 +87,8 @@ def main(argv=None) -> int:
   p.add_argument("--num-envs", type=int, default=8192)
   p.add_argument("--parts", action="store_true", help="also compile the step's pieces apart")
   p.add_argument("--top", type=int, default=25)
+  p.add_argument("--steps", type=int, default=20,
+                 help="time this many calls of the compiled step (0: none)")
   p.add_argument("--json", default=None, help="append the rows to this JSON-lines file")
   args = p.parse_args(argv)
   if args.num_envs < 1:
@@ -110,7 +128,17 @@ def main(argv=None) -> int:
                  ("dynamics_pair", jax.jit(jax.vmap(dynamics)).lower(state)),
                  ("planner", jax.jit(jax.vmap(plan)).lower(state, dyn_true)),
                  ("wbc_qp", jax.jit(jax.vmap(qp)).lower(dyn_base, refs))]
-  rows = [profile_compile(name, lowered, args.top) for name, lowered in programs]
+  rows, compiled = [], {}
+  for name, lowered in programs:
+    row, compiled[name] = profile_compile(name, lowered, args.top)
+    rows.append(row)
+  if args.steps > 0:
+    state = compiled["reset"](keys)
+    sec = time_steps(compiled["step"], state, jnp.zeros(action.shape, action.dtype), args.steps)
+    rows[1]["step_ms"] = round(sec * 1e3, 3)
+    rows[1]["env_steps_per_s"] = round(args.num_envs / sec)
+    print(f"\nstep: {sec * 1e3:.2f} ms per call, {args.num_envs / sec:,.0f} env steps/s "
+          f"(zero action, {args.steps} calls)")
   if args.json:
     with open(args.json, "a") as f:
       for r in rows:

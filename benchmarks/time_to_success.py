@@ -74,7 +74,9 @@ def summarize(out: str) -> Dict[str, Any]:
       "setup_s": updates[0].get("time/setup_s", float("nan")) if updates else float("nan"),
       # the first update's split of compile_s (train.trainer)
       **{k: updates[0].get(f"time/{k}", float("nan")) if updates else float("nan")
-         for k in ("init_s", "reset_s", "rollout_compile_s", "update_compile_s")},
+         for k in ("init_s", "reset_s", "rollout_compile_s", "update_compile_s",
+                   # the setup's split (train.api)
+                   "setup_backend_s", "setup_env_s", "setup_ppo_s")},
       "eval_compile_s": next((r["time/first_eval_compile_s"] for r in rows
                               if "time/first_eval_compile_s" in r), float("nan")),
       "evals": [(round(t, 1), s, round(100 * v, 1)) for t, s, v in evals],

@@ -48,6 +48,9 @@ def test_trains_in_process_with_progress_fn_bar_and_export(tmp_path, capsys):
   row = next(r for r in _rows(out) if r.get("update") == 1)
   assert 0.0 < row["time/setup_s"] < total and setup + compiling <= total + 0.1
   assert row["time/setup_s"] == pytest.approx(setup, abs=0.06)
+  # Its parts (the backend's start, the env's and the training's construction) lie within it.
+  parts = [row[f"time/setup_{k}_s"] for k in ("backend", "env", "ppo")]
+  assert all(p >= 0.0 for p in parts) and sum(parts) <= row["time/setup_s"], row
   assert "time/setup_s" not in next(r for r in _rows(out) if r.get("update") == 2)
   # tqdm's bar, on stderr: the steps done of the total and its rate.
   assert "training: 100%" in printed.err, printed.err

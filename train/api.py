@@ -317,7 +317,9 @@ def train(robot: str = "kangaroo", method: Optional[str] = None, *, out: str,
     raise TrainError("resume and overwrite exclude each other")
   robot = envs.robot_name(robot)
   enable_compile_cache(compile_cache_dir(compile_cache))
-  is_main = jax.process_index() == 0
+  t_backend = time.perf_counter()
+  is_main = jax.process_index() == 0  # the first call starts JAX's backend (the GPU's driver)
+  setup = {"time/setup_backend_s": time.perf_counter() - t_backend}
   given: Dict[str, Any] = {}
   for key, value in (("num_envs", num_envs), ("num_timesteps", num_timesteps), ("seed", seed),
                      ("env.beta", beta)):
@@ -341,16 +343,20 @@ def train(robot: str = "kangaroo", method: Optional[str] = None, *, out: str,
       raise TrainError(f"--out {out} holds a run ({', '.join(found)}); pass --resume to "
                        "continue it or --overwrite to replace it")
     _clear_earlier_run(out, progress.log)
+  t_env = time.perf_counter()
   try:
     env = envs.make(cfg.robot, cfg.env, residual=cfg.residual)
   except KeyError as e:
     raise TrainError(e.args[0]) from None
   except ValueError as e:  # e.g. a robot or controller setting that the robot rejects
     raise TrainError(str(e)) from None
+  setup["time/setup_env_s"] = time.perf_counter() - t_env
+  t_ppo = time.perf_counter()
   try:
     ppo = ppo_lib.make_ppo(env, cfg, devices)
   except ValueError as e:
     raise TrainError(str(e)) from None
+  setup["time/setup_ppo_s"] = time.perf_counter() - t_ppo
   # Written once the env and the training setup accept the config: a refused run leaves no
   # config.json behind to block the corrected command.
   config_dict = ppo_lib.config_to_dict(cfg)
@@ -387,8 +393,9 @@ def train(robot: str = "kangaroo", method: Optional[str] = None, *, out: str,
     if is_main:
       if metrics.get("update") == first_update:
         # Setup (the env, the controller, the training setup, a checkpoint to resume) apart from
-        # the trainer's compiling (tracing or loading the programs, the envs' reset).
-        metrics = {**metrics, "time/setup_s": setup_s}
+        # the trainer's compiling (tracing or loading the programs, the envs' reset); of the
+        # setup, the backend's start and the env's and the training's construction.
+        metrics = {**metrics, "time/setup_s": setup_s, **setup}
         progress.log(f"first update after {time.perf_counter() - t_start:.1f} s (setup "
                      f"{setup_s:.1f} s, compiling {metrics['time/compile_s']:.1f} s)")
       progress.update(step, metrics)
