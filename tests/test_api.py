@@ -3,6 +3,8 @@
 import json
 import os
 import re
+import subprocess
+import sys
 
 import pytest
 
@@ -82,3 +84,28 @@ def test_bad_input_is_a_one_line_train_error(tmp_path, kwargs, words):
   message = str(e.value)
   assert words in message and "\n" not in message, message
   assert not os.path.exists(tmp_path / "r" / "metrics.jsonl")
+
+
+def test_summary_writer_leaves_torch_and_boto3_unimported(tmp_path):
+  # Stand-ins for the optional packages, which announce their import: tensorboardX imports
+  # torch and boto3 when present (torch alone took seconds of a GPU run's setup).
+  fake = tmp_path / "site"
+  for name in ("torch", "boto3"):
+    (fake / name).mkdir(parents=True)
+    (fake / name / "__init__.py").write_text("import sys\nsys.stderr.write('imported %s\\n')\n"
+                                             % name)
+  code = ("import sys\nfrom train import api\n"
+          f"w = api.summary_writer({str(tmp_path / 'tb')!r})\nw.add_scalar('loss', 1.5, 3)\n"
+          "w.close()\nassert 'torch' not in sys.modules and 'boto3' not in sys.modules\n"
+          "import torch, boto3\n")  # importable again afterwards
+  env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+      [str(fake), os.path.dirname(os.path.dirname(os.path.abspath(__file__)))]))
+  run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=120)
+  assert run.returncode == 0, run.stderr
+  # Only the explicit imports at the end ran the stand-ins.
+  assert run.stderr.count("imported torch") == 1 and run.stderr.count("imported boto3") == 1
+  event_accumulator = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")
+  acc = event_accumulator.EventAccumulator(str(tmp_path / "tb"))
+  acc.Reload()
+  assert [(e.step, e.value) for e in acc.Scalars("loss")] == [(3, 1.5)]

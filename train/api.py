@@ -277,6 +277,28 @@ class _Progress:
       self.bar = None
 
 
+# tensorboardX's optional integrations that a run's scalars never use: it imports torch (for
+# tensor types) and boto3 (for s3:// folders) when they are installed, and torch alone took 7.3 s
+# of a GPU run's setup on an H200 host (`time/setup_s`).
+_TENSORBOARD_UNUSED = ("torch", "boto3")
+
+
+def summary_writer(logdir: str):
+  """tensorboardX's `SummaryWriter` for the local folder `logdir`, imported without its optional
+  torch and S3 support (`_TENSORBOARD_UNUSED`) unless the process has imported them already.
+  The scalars it writes are the same."""
+  blocked = [m for m in _TENSORBOARD_UNUSED if m not in sys.modules]
+  for m in blocked:
+    sys.modules[m] = None  # `import m` raises ImportError, which tensorboardX handles
+  try:
+    from tensorboardX import SummaryWriter  # pylint: disable=g-import-not-at-top
+  finally:
+    for m in blocked:
+      if m in sys.modules and sys.modules[m] is None:
+        del sys.modules[m]
+  return SummaryWriter(logdir)
+
+
 def train(robot: str = "kangaroo", method: Optional[str] = None, *, out: str,
           num_envs: Optional[int] = None, num_timesteps: Optional[int] = None,
           seed: Optional[int] = None, beta: Optional[float] = None,
@@ -383,8 +405,7 @@ def train(robot: str = "kangaroo", method: Optional[str] = None, *, out: str,
       _truncate_metrics(metrics_path, 0)
       shutil.rmtree(os.path.join(out, "exports"), ignore_errors=True)
 
-  from tensorboardX import SummaryWriter  # pylint: disable=g-import-not-at-top
-  writer = SummaryWriter(os.path.join(out, "tb")) if is_main else None
+  writer = summary_writer(os.path.join(out, "tb")) if is_main else None
   metrics_file = open(metrics_path, "a") if is_main else None
 
   first_update = int(initial_state.update_steps) + 1 if initial_state is not None else 1
