@@ -205,3 +205,27 @@ def test_a_second_training_run_loads_every_program_and_trains_the_same(tmp_path,
   traced = trainer.train(env, other)
   assert losses(third) == losses(traced) and len(losses(third)) == 4
   assert losses(third)[32] != losses(first)[32]  # the seed reached the run
+
+
+def test_compiler_options_reach_xla_both_traced_and_kept(tmp_path, monkeypatch):
+  # XLA rejects an option it does not know: the options reach the compile on both paths.
+  bad = {"xla_no_such_option_at_all": 1}
+  for folder in (None, str(tmp_path), str(tmp_path)):  # traced, then exported, then loaded
+    program = traces.Program(step, _args(), "step", folder, "key" if folder else None, bad)
+    try:
+      program.compile()
+    except Exception as e:  # pylint: disable=broad-except
+      assert "xla_no_such_option_at_all" in str(e), e
+    else:
+      raise AssertionError("an unknown XLA option compiled")
+  good = traces.Program(step, _args(), "step", str(tmp_path), "key",
+                        {"xla_gpu_autotune_level": 0})
+  out, _ = good.compile()(*_args())
+  np.testing.assert_array_equal(out.x, [0.5, 2.5, 4.5])
+  # Without autotuning for the env, its programs skip it on a GPU only.
+  cfg = ppo_lib.PPOConfig(env_autotune=False)
+  assert trainer.env_compiler_options(cfg) is None  # this CPU
+  gpu = [type("Device", (), {"platform": "gpu"})()]
+  monkeypatch.setattr(jax, "devices", lambda *a: gpu)
+  assert trainer.env_compiler_options(cfg) == {"xla_gpu_autotune_level": 0}
+  assert trainer.env_compiler_options(dataclasses.replace(cfg, env_autotune=True)) is None

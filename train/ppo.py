@@ -112,6 +112,12 @@ class PPOConfig:
       time, so points of the curve are comparable).
     eval_length: env steps of an evaluation episode (0: `episode_length`); it succeeds when it
       does not terminate within them.
+    env_autotune: XLA's GEMM autotuning for the programs that step the env (the reset, the
+      rollout with its policy forward, the evaluator) on a GPU; the update keeps it either way.
+      Their matrices are per env and small: on one H200 at 8192 Kangaroo envs the env step alone
+      ran in 56.5 ms with autotuning and 57.1 ms without, and compiled in 51.0-54.8 s against
+      45.3 s (`benchmarks/compile_profile.py`). Off (False) they compile at
+      `xla_gpu_autotune_level=0`.
     seed: PRNG seed.
     network: actor/critic sizes.
     env: the env's config (`train.envs.default_config(robot)`; e.g. `EnvConfig(beta=1.0)`),
@@ -154,6 +160,7 @@ class PPOConfig:
   num_evals: int = 0
   eval_episodes: int = 128
   eval_length: int = 0
+  env_autotune: bool = True
   seed: int = 0
   network: networks_lib.NetworkConfig = networks_lib.NetworkConfig()
   env: Any = None

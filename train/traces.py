@@ -26,7 +26,7 @@ import os
 import pathlib
 import pickle
 import tempfile
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Callable, Dict, Optional, Sequence
 
 import jax
 from jax import export
@@ -137,15 +137,18 @@ def _signature(args) -> str:
 
 
 class Program:
-  """The program of jitted `fn` for arguments shaped as `args`, to compile.
+  """The program of jitted `fn` for arguments shaped as `args`, to compile (with XLA's
+  `compiler_options`, e.g. `{"xla_gpu_autotune_level": 0}`, if given).
 
   Attributes:
     loaded: True if the program came from `folder` (no tracing ran).
   """
 
   def __init__(self, fn: Callable, args: Sequence[Any], name: str,
-               folder: Optional[str], key: Optional[str]):
+               folder: Optional[str], key: Optional[str],
+               compiler_options: Optional[Dict[str, Any]] = None):
     self._fn, self._args, self.name = fn, tuple(args), name
+    self._compiler_options = dict(compiler_options or {}) or None
     self._exported = None
     self._out_shape = None
     self.loaded = False
@@ -212,14 +215,15 @@ class Program:
 
         # Named as the traced function, so that its compilation cache entry is too.
         program.__name__ = program.__qualname__ = self.name
-        compiled = jax.jit(program).lower(*jax.tree.leaves(self._args)).compile()
+        compiled = jax.jit(program).lower(*jax.tree.leaves(self._args)).compile(
+            compiler_options=self._compiler_options)
       except Exception as e:  # pylint: disable=broad-except  (trace as usual)
         log.warning("%s: the kept program did not compile, traced as usual (%s)", self.name,
                     type(e).__name__)
         self._exported = None
         self.loaded = False
     if self._exported is None:
-      return self._fn.lower(*self._args).compile()
+      return self._fn.lower(*self._args).compile(compiler_options=self._compiler_options)
     out_tree = self._out_tree
 
     def call(*args):

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from typing import Callable, Dict, NamedTuple, Optional
+from typing import Any, Callable, Dict, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -117,8 +117,9 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
   if ppo.mesh is None:
     # With the persistent compilation cache on, the traced programs are kept beside it.
     key = traces.run_key(ppo_lib.config_to_dict(cfg), env)
-    reset = traces.Program(jax.jit(ppo.reset), (reset_key,), "reset", traces.folder(), key)
-    compiles = start_compiles(ppo, ts, reset.out_shape, key)
+    reset = traces.Program(jax.jit(ppo.reset), (reset_key,), "reset", traces.folder(), key,
+                           env_compiler_options(cfg))
+    compiles = start_compiles(ppo, ts, reset.out_shape, key, env_compiler_options(cfg))
     t_reset = time.perf_counter()
     rs = jax.block_until_ready(ppo.place(reset.compile()(reset_key)))
     reset_s = time.perf_counter() - t_reset
@@ -130,7 +131,7 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
     t_reset = time.perf_counter()
     rs = jax.block_until_ready(ppo.reset(reset_key))
     reset_s = time.perf_counter() - t_reset
-    compiles = start_compiles(ppo, ts, rs)
+    compiles = start_compiles(ppo, ts, rs, rollout_options=env_compiler_options(cfg))
   tracker = EpisodeTracker()
   history = []
   last_saved = int(ts.update_steps)
@@ -169,7 +170,8 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
     eval_args = ((ts.acting_policy, ts.normalizer), eval_key)
     # Traced (or loaded from disk) on the compile's own thread.
     return _BackgroundCompile(lambda: traces.Program(
-        evaluate_fn, eval_args, "evaluator", traces.folder(), key).compile(), "evaluator")
+        evaluate_fn, eval_args, "evaluator", traces.folder(), key,
+        env_compiler_options(cfg)).compile(), "evaluator")
 
   if marks and marks[0] == 0:
     marks.pop(0)
@@ -267,14 +269,25 @@ class _BackgroundCompile:
     return self._result
 
 
+def env_compiler_options(cfg: ppo_lib.PPOConfig) -> Optional[Dict[str, Any]]:
+  """XLA's options for the programs that step the env (`PPOConfig.env_autotune`): no GEMM
+  autotuning on a GPU unless the config asks for it; None (XLA's defaults) elsewhere."""
+  if cfg.env_autotune or jax.devices()[0].platform not in ("gpu", "cuda", "rocm"):
+    return None
+  return {"xla_gpu_autotune_level": 0}
+
+
 def start_compiles(ppo: ppo_lib.PPO, ts: ppo_lib.TrainingState, rs: ppo_lib.RolloutState,
-                   trace_key: Optional[str] = None):
+                   trace_key: Optional[str] = None,
+                   rollout_options: Optional[Dict[str, Any]] = None):
   """Background compiles of `ppo.rollout_step` and `ppo.update_step` for these states (`rs`
   may be its `jax.eval_shape`); `.compiled()` waits for each. With `trace_key`
   (`traces.fingerprint`) and the persistent compilation cache on, their traced programs are
-  kept on disk (`train.traces`) and a later run with the same key does not trace them again."""
+  kept on disk (`train.traces`) and a later run with the same key does not trace them again.
+  `rollout_options`: XLA's options for the rollout (`env_compiler_options`)."""
   folder = traces.folder() if trace_key is not None else None
-  rollout = traces.Program(ppo.rollout_step, (ts, rs), "rollout_step", folder, trace_key)
+  rollout = traces.Program(ppo.rollout_step, (ts, rs), "rollout_step", folder, trace_key,
+                           rollout_options)
   # XLA compiles off the GIL: the update's trace runs meanwhile.
   rollout_compile = _BackgroundCompile(rollout.compile, "rollout_step")
   rollout_shape = rollout.out_shape
