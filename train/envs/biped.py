@@ -175,6 +175,12 @@ class EnvConfig:
     return int(round(self.episode_seconds / CTRL_DT))
 
 
+def _device(x, dtype) -> jax.Array:
+  """`x` on the device as `dtype`, converted on the host: converting on the device compiles a
+  program per shape (a fraction of a second each on a GPU, at every env's construction)."""
+  return jax.device_put(np.asarray(x, dtype))
+
+
 def parse_wbc_overrides(text: str) -> tuple:
   """A command line's `name=value[,name=value]` as `EnvConfig.wbc_overrides` ("": none).
 
@@ -231,12 +237,12 @@ class BipedEnv:
         dcm_termination=float(config.dcm_termination),
         fall_height=float(config.fall_height * self.robot.home_qpos[2]),
         command_period=int(round(config.command_period / CTRL_DT)),
-        command_low=jnp.asarray([g.min_vx * frac[0], -hi[1], -hi[2]], jnp.float32),
-        command_high=jnp.asarray(hi, jnp.float32),
-        torque_limits=jnp.asarray(self.robot.torque_limits, jnp.float32),
-        actuated_qpos=jnp.array(self.walker.wbc_cfg.actuated_qpos),
-        actuated_dofs=jnp.array(self.walker.wbc_cfg.actuated_dofs))
-    self.home_qpos = jnp.asarray(self.robot.home_qpos, jnp.float32)
+        command_low=_device([g.min_vx * frac[0], -hi[1], -hi[2]], np.float32),
+        command_high=_device(hi, np.float32),
+        torque_limits=_device(self.robot.torque_limits, np.float32),
+        actuated_qpos=_device(self.walker.wbc_cfg.actuated_qpos, np.int32),
+        actuated_dofs=_device(self.walker.wbc_cfg.actuated_dofs, np.int32))
+    self.home_qpos = _device(self.robot.home_qpos, np.float32)
     nu = self.mj_model.nu
     self._obs_size = 4 * nu + 3 + 6
     self._priv_size = self._obs_size + 3 + 3 + 3 * nu + 3 + 6
