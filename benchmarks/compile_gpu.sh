@@ -6,10 +6,11 @@
 #     steady-state training steps/s of the later updates, so that a flag that compiles faster is
 #     seen with what it costs at run time;
 #  2. warm: the first flag set again into its cache.
-# EVALS=1 has the first flag set's runs evaluate once, at their end (the cold one then waits for
+# WARM=0 leaves out the warm run. EVALS=1 has the first flag set's runs evaluate once, at their end (the cold one then waits for
 # the evaluator's compile; the warm one loads it beside its second update).
 #   OUT=/tmp/out [ROBOT=kangaroo] [FLAGS="default autotune0"] [NUM_ENVS=8192] \
-#     [UPDATES=4] [TIMEOUT=240] [EVALS=0] [SET="env.impl=warp"] bash benchmarks/compile_gpu.sh
+#     [UPDATES=4] [TIMEOUT=240] [EVALS=0] [WARM=1] [SET="env.impl=warp"] \
+#     bash benchmarks/compile_gpu.sh
 set -u
 OUT=${OUT:-/tmp/compile_gpu}
 ROBOT=${ROBOT:-kangaroo}
@@ -19,6 +20,7 @@ UPDATES=${UPDATES:-4}
 TIMEOUT=${TIMEOUT:-240}
 SET=${SET:-}
 EVALS=${EVALS:-0}
+WARM=${WARM:-1}
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null
 flags_of() {
@@ -59,7 +61,9 @@ echo "|---|---|---|---|---|---|---|---|---|---|" >> "$OUT/compile_gpu.md"
 for f in $FLAGS; do
   if [ "$f" = "$first" ]; then run "$f" cold "$EVALS"; else run "$f" cold 0; fi
 done
-run "$first" warm "$EVALS"
+if [ "$WARM" != 0 ]; then
+  run "$first" warm "$EVALS"
+fi
 du -sh "$OUT/cache_$first"
 rm -rf "$OUT"/run_* "$OUT"/cache_*
 cat "$OUT/compile_gpu.md"
