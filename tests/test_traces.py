@@ -172,6 +172,15 @@ def test_a_second_training_run_loads_every_program_and_trains_the_same(tmp_path,
     loaded.append((self.name, self.loaded))
 
   monkeypatch.setattr(traces.Program, "__init__", spy)
+  executables = []
+  compile_original = traces.Program.compile
+
+  def compile_spy(self):
+    out = compile_original(self)
+    executables.append((self.name, self.executable_loaded))
+    return out
+
+  monkeypatch.setattr(traces.Program, "compile", compile_spy)
   cfg = ppo_lib.make_config("bor", num_envs=4, unroll_length=8, num_minibatches=2,
                             episode_length=20, num_timesteps=4 * 8 * 2, num_evals=2,
                             eval_episodes=4, eval_length=10,
@@ -182,10 +191,14 @@ def test_a_second_training_run_loads_every_program_and_trains_the_same(tmp_path,
   first = trainer.train(env, cfg)
   names = ["evaluator", "reset", "rollout_step", "update_step"]
   assert sorted(loaded) == [(n, False) for n in names]
+  assert sorted(executables) == [(n, False) for n in names]
   assert len(_files(tmp_path)) == 4
+  assert len(list(tmp_path.glob(f"*{traces.EXECUTABLE_SUFFIX}"))) == 4
   loaded.clear()
+  executables.clear()
   second = trainer.train(env, cfg)
   assert sorted(loaded) == [(n, True) for n in names]
+  assert sorted(executables) == [(n, True) for n in names]  # nothing lowered or compiled
   # Rows by step: an evaluation that finishes compiling late has its own row, so the order of
   # the rows depends on timing.
   losses = lambda r: {m["env_steps"]: m["loss/total"] for m in r.metrics if "loss/total" in m}
@@ -229,3 +242,34 @@ def test_compiler_options_reach_xla_both_traced_and_kept(tmp_path, monkeypatch):
   monkeypatch.setattr(jax, "devices", lambda *a: gpu)
   assert trainer.env_compiler_options(cfg) == {"xla_gpu_autotune_level": 0}
   assert trainer.env_compiler_options(dataclasses.replace(cfg, env_autotune=True)) is None
+
+
+def test_a_kept_executable_loads_per_options_and_a_damaged_one_compiles_again(tmp_path, caplog):
+  args = _args()
+  want = step(*args)
+  execs = lambda: sorted(tmp_path.glob(f"*{traces.EXECUTABLE_SUFFIX}"))
+  first = traces.Program(step, args, "step", str(tmp_path), "key")
+  jax.tree.map(np.testing.assert_array_equal, first.compile()(*args), want)
+  assert not first.executable_loaded and len(execs()) == 1
+  second = traces.Program(step, args, "step", str(tmp_path), "key")
+  got = second.compile()(*args)
+  assert second.executable_loaded and isinstance(got[0], State)
+  jax.tree.map(np.testing.assert_array_equal, got, want)
+  # Other compiler options are another executable, compiled and kept beside the first.
+  other = traces.Program(step, args, "step", str(tmp_path), "key",
+                         {"xla_gpu_autotune_level": 0})
+  jax.tree.map(np.testing.assert_array_equal, other.compile()(*args), want)
+  assert not other.executable_loaded and len(execs()) == 2
+  # Without a folder, none is kept or loaded.
+  assert not traces.Program(step, args, "step", None, None).executable_loaded
+  for path in execs():
+    path.write_bytes(b"not an executable")
+  with caplog.at_level(logging.WARNING, logger="train.traces"):
+    again = traces.Program(step, args, "step", str(tmp_path), "key")
+    got = again.compile()(*args)
+  assert not again.executable_loaded and "compiled as usual" in caplog.text
+  jax.tree.map(np.testing.assert_array_equal, got, want)
+  # ... and kept anew, for the next run to load.
+  final = traces.Program(step, args, "step", str(tmp_path), "key")
+  jax.tree.map(np.testing.assert_array_equal, final.compile()(*args), want)
+  assert final.executable_loaded

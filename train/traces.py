@@ -6,6 +6,10 @@ it to StableHLO, and that was most of a warm start (docs/results.md, "Training: 
 update"). `Program` keeps a jitted function's exported StableHLO for one set of argument shapes in
 a folder beside the compilation cache: the first run traces, exports and saves it; a later run
 with the same fingerprint loads it and compiles it, which the persistent cache then answers.
+Beside it, the compiled executable is kept too (`jax.experimental.serialize_executable`, keyed
+also by the compiler options, `XLA_FLAGS` and the backend's version): a later run loads it
+directly, without lowering the kept program or computing, reading and decompressing the
+persistent cache's entry.
 
 The fingerprint (`fingerprint`) covers what the traced program depends on: the source of this
 project's packages, the versions of JAX, jaxlib, MuJoCo and MJX, the backend and device kind,
@@ -30,6 +34,7 @@ from typing import Any, Callable, Dict, Optional, Sequence
 
 import jax
 from jax import export
+from jax.experimental import serialize_executable
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +46,9 @@ SUFFIX = ".jaxexport"
 DISABLED_CHECKS = (export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton"),)
 # Saved programs kept per folder (the most recently used); each holds one program's StableHLO.
 MAX_FILES = 64
+# Compiled executables kept per folder (the most recently used; each a few to tens of MB).
+EXECUTABLE_SUFFIX = ".jaxexec"
+MAX_EXECUTABLES = 16
 
 
 @functools.lru_cache(maxsize=1)
@@ -142,6 +150,8 @@ class Program:
 
   Attributes:
     loaded: True if the program came from `folder` (no tracing ran).
+    executable_loaded: True if its compiled executable came from `folder` too (no lowering,
+      and no compile or compilation-cache lookup, ran).
   """
 
   def __init__(self, fn: Callable, args: Sequence[Any], name: str,
@@ -153,6 +163,8 @@ class Program:
     self._out_shape = None
     self.loaded = False
     self._in_tree = jax.tree.structure(self._args)
+    self._folder, self._digest = None, None
+    self.executable_loaded = False
     if folder is not None and key is not None:
       try:
         self._exported, self._out_tree = self._load_or_export(folder, key)
@@ -174,6 +186,7 @@ class Program:
 
   def _load_or_export(self, folder: str, key: str):
     digest = hashlib.sha256((key + _signature(self._args)).encode()).hexdigest()[:32]
+    self._folder, self._digest = folder, digest
     path = os.path.join(folder, f"{self.name}-{digest}{SUFFIX}")
     if os.path.exists(path):
       with open(path, "rb") as f:
@@ -206,7 +219,8 @@ class Program:
 
   def compile(self) -> Callable:
     """The compiled program: `(*args) -> outputs`, trees as `fn`'s."""
-    if self._exported is not None:
+    compiled = self._load_executable() if self._exported is not None else None
+    if compiled is None and self._exported is not None:
       try:
         exported = self._exported
 
@@ -217,6 +231,7 @@ class Program:
         program.__name__ = program.__qualname__ = self.name
         compiled = jax.jit(program).lower(*jax.tree.leaves(self._args)).compile(
             compiler_options=self._compiler_options)
+        self._save_executable(compiled)
       except Exception as e:  # pylint: disable=broad-except  (trace as usual)
         log.warning("%s: the kept program did not compile, traced as usual (%s)", self.name,
                     type(e).__name__)
@@ -231,12 +246,56 @@ class Program:
 
     return call
 
+  # The compiled executable, kept beside the traced program -----------------------------------
+  def _executable_path(self) -> Optional[str]:
+    """Where the compiled executable of this program, for these options, XLA flags and
+    backend (its driver's version), is kept; None without a folder."""
+    if self._folder is None or self._digest is None:
+      return None
+    parts = (self._digest, sorted((self._compiler_options or {}).items()),
+             os.environ.get("XLA_FLAGS", ""), jax.devices()[0].client.platform_version)
+    digest = hashlib.sha256(repr(parts).encode()).hexdigest()[:32]
+    return os.path.join(self._folder, f"{self.name}-{digest}{EXECUTABLE_SUFFIX}")
 
-def _prune(folder: str):
-  """Keeps the `MAX_FILES` most recently used programs in `folder`."""
-  files = sorted(pathlib.Path(folder).glob(f"*{SUFFIX}"), key=lambda p: p.stat().st_mtime,
+  def _load_executable(self):
+    """The kept executable (`jax.experimental.serialize_executable`), or None: loading it skips
+    the kept program's lowering and the compilation cache's key, read and decompression."""
+    path = self._executable_path()
+    if path is None or not os.path.exists(path):
+      return None
+    try:
+      with open(path, "rb") as f:
+        blob = pickle.load(f)
+      compiled = serialize_executable.deserialize_and_load(
+          blob["payload"], blob["in_tree"], blob["out_tree"])
+      os.utime(path)  # most recently used
+      self.executable_loaded = True
+      return compiled
+    except Exception as e:  # pylint: disable=broad-except  (compile as usual)
+      log.warning("%s: the kept executable did not load, compiled as usual (%s)", self.name,
+                  type(e).__name__)
+      return None
+
+  def _save_executable(self, compiled):
+    path = self._executable_path()
+    if path is None:
+      return
+    try:
+      payload, in_tree, out_tree = serialize_executable.serialize(compiled)
+      with tempfile.NamedTemporaryFile(dir=self._folder, suffix=".tmp", delete=False) as f:
+        pickle.dump({"payload": payload, "in_tree": in_tree, "out_tree": out_tree}, f)
+      os.replace(f.name, path)
+      _prune(self._folder, EXECUTABLE_SUFFIX, MAX_EXECUTABLES)
+    except Exception as e:  # pylint: disable=broad-except  (the persistent cache still has it)
+      log.warning("%s: the executable is not kept (%s: %s)", self.name, type(e).__name__,
+                  str(e).splitlines()[0] if str(e) else "")
+
+
+def _prune(folder: str, suffix: str = SUFFIX, keep: int = MAX_FILES):
+  """Keeps the `keep` most recently used files ending in `suffix` in `folder`."""
+  files = sorted(pathlib.Path(folder).glob(f"*{suffix}"), key=lambda p: p.stat().st_mtime,
                  reverse=True)
-  for p in files[MAX_FILES:]:
+  for p in files[keep:]:
     p.unlink(missing_ok=True)
 
 
