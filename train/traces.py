@@ -7,9 +7,9 @@ update"). `Program` keeps a jitted function's exported StableHLO for one set of 
 a folder beside the compilation cache: the first run traces, exports and saves it; a later run
 with the same fingerprint loads it and compiles it, which the persistent cache then answers.
 Beside it, the compiled executable is kept too (`jax.experimental.serialize_executable`, keyed
-also by the compiler options, `XLA_FLAGS` and the backend's version): a later run loads it
-directly, without lowering the kept program or computing, reading and decompressing the
-persistent cache's entry.
+also by the compiler options, `XLA_FLAGS`, the backend's version and the host CPU): a later run
+loads it directly, without lowering the kept program or computing, reading and decompressing
+the persistent cache's entry.
 
 The fingerprint (`fingerprint`) covers what the traced program depends on: the source of this
 project's packages, the versions of JAX, jaxlib, MuJoCo and MJX, the backend and device kind,
@@ -29,6 +29,7 @@ import logging
 import os
 import pathlib
 import pickle
+import platform
 import tempfile
 from typing import Any, Callable, Dict, Optional, Sequence
 
@@ -248,12 +249,13 @@ class Program:
 
   # The compiled executable, kept beside the traced program -----------------------------------
   def _executable_path(self) -> Optional[str]:
-    """Where the compiled executable of this program, for these options, XLA flags and
-    backend (its driver's version), is kept; None without a folder."""
+    """Where the compiled executable of this program, for these options, XLA flags, backend
+    (its driver's version) and host CPU, is kept; None without a folder."""
     if self._folder is None or self._digest is None:
       return None
     parts = (self._digest, sorted((self._compiler_options or {}).items()),
-             os.environ.get("XLA_FLAGS", ""), jax.devices()[0].client.platform_version)
+             os.environ.get("XLA_FLAGS", ""), jax.devices()[0].client.platform_version,
+             _host_cpu())
     digest = hashlib.sha256(repr(parts).encode()).hexdigest()[:32]
     return os.path.join(self._folder, f"{self.name}-{digest}{EXECUTABLE_SUFFIX}")
 
@@ -289,6 +291,19 @@ class Program:
     except Exception as e:  # pylint: disable=broad-except  (the persistent cache still has it)
       log.warning("%s: the executable is not kept (%s: %s)", self.name, type(e).__name__,
                   str(e).splitlines()[0] if str(e) else "")
+
+
+@functools.lru_cache(maxsize=1)
+def _host_cpu() -> str:
+  """The host CPU's model and instruction-set flags: XLA's CPU code is built for the host's
+  instruction set, so an executable kept in a folder that several machines share is only loaded
+  by a machine of the same kind."""
+  try:
+    with open("/proc/cpuinfo") as f:
+      lines = [l for l in f.read().splitlines() if l.startswith(("model name", "flags"))]
+    return hashlib.sha256("\n".join(sorted(set(lines))).encode()).hexdigest()
+  except OSError:
+    return f"{platform.machine()}|{platform.processor()}"
 
 
 def _prune(folder: str, suffix: str = SUFFIX, keep: int = MAX_FILES):
