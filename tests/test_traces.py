@@ -9,6 +9,7 @@ import typing
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from train import envs
 from train import ppo as ppo_lib
@@ -162,7 +163,8 @@ def test_the_run_key_leaves_out_only_the_host_loops_fields(monkeypatch, tmp_path
     assert traces.run_key({**cfg, name: value}, Env(None)) != key, name
 
 
-def test_a_second_training_run_loads_every_program_and_trains_the_same(tmp_path, monkeypatch):
+def test_a_second_training_run_loads_every_program_and_trains_the_same(tmp_path, monkeypatch,
+                                                                       empty_compile_cache):
   monkeypatch.setattr(traces, "folder", lambda: str(tmp_path))
   loaded = []
   original = traces.Program.__init__
@@ -244,7 +246,29 @@ def test_compiler_options_reach_xla_both_traced_and_kept(tmp_path, monkeypatch):
   assert trainer.env_compiler_options(dataclasses.replace(cfg, env_autotune=True)) is None
 
 
-def test_a_kept_executable_loads_per_options_and_a_damaged_one_compiles_again(tmp_path, caplog):
+@pytest.fixture
+def empty_compile_cache(tmp_path):
+  """JAX's persistent compilation cache in an empty folder of its own (that every compile,
+  however quick, fills), so that no program of the test run's shared cache answers a compile
+  here; the run's cache is restored after."""
+  from jax.experimental.compilation_cache import compilation_cache as cc  # pylint: disable=g-import-not-at-top
+  keys = ("jax_enable_compilation_cache", "jax_compilation_cache_dir",
+          "jax_persistent_cache_min_compile_time_secs")
+  before = {k: getattr(jax.config, k) for k in keys}
+  cc.reset_cache()
+  jax.config.update("jax_enable_compilation_cache", True)
+  jax.config.update("jax_compilation_cache_dir", str(tmp_path / "jax_cache"))
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+  try:
+    yield
+  finally:
+    for k, v in before.items():
+      jax.config.update(k, v)
+    cc.reset_cache()
+
+
+def test_a_kept_executable_loads_per_options_and_a_damaged_one_compiles_again(
+    tmp_path, caplog, empty_compile_cache):
   args = _args()
   want = step(*args)
   execs = lambda: sorted(tmp_path.glob(f"*{traces.EXECUTABLE_SUFFIX}"))
@@ -269,7 +293,25 @@ def test_a_kept_executable_loads_per_options_and_a_damaged_one_compiles_again(tm
     got = again.compile()(*args)
   assert not again.executable_loaded and "compiled as usual" in caplog.text
   jax.tree.map(np.testing.assert_array_equal, got, want)
-  # ... and kept anew, for the next run to load.
-  final = traces.Program(step, args, "step", str(tmp_path), "key")
-  jax.tree.map(np.testing.assert_array_equal, final.compile()(*args), want)
-  assert final.executable_loaded
+  # The damaged one that it tried is gone (warned once); the other options' one is untouched.
+  assert len(execs()) == 1
+
+
+def test_an_executable_that_the_compilation_cache_answered_is_not_kept(tmp_path,
+                                                                      empty_compile_cache):
+  # XLA's CPU backend leaves its code out when it serializes an executable that it loaded from
+  # the persistent cache, and such a copy fails when it runs: only fresh compiles are kept.
+  args = _args()
+  want = step(*args)
+  execs = lambda d: sorted(d.glob(f"*{traces.EXECUTABLE_SUFFIX}"))
+  one, two = tmp_path / "one", tmp_path / "two"
+  jax.tree.map(np.testing.assert_array_equal,
+               traces.Program(step, args, "step", str(one), "key").compile()(*args), want)
+  assert len(execs(one)) == 1  # compiled here: kept
+  # The same program in another folder: the persistent cache answers, and nothing is kept.
+  jax.tree.map(np.testing.assert_array_equal,
+               traces.Program(step, args, "step", str(two), "key").compile()(*args), want)
+  assert execs(two) == []
+  again = traces.Program(step, args, "step", str(two), "key")
+  jax.tree.map(np.testing.assert_array_equal, again.compile()(*args), want)
+  assert not again.executable_loaded

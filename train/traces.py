@@ -31,6 +31,7 @@ import pathlib
 import pickle
 import platform
 import tempfile
+import threading
 from typing import Any, Callable, Dict, Optional, Sequence
 
 import jax
@@ -230,9 +231,13 @@ class Program:
 
         # Named as the traced function, so that its compilation cache entry is too.
         program.__name__ = program.__qualname__ = self.name
+        _cache_hits.hit = False
         compiled = jax.jit(program).lower(*jax.tree.leaves(self._args)).compile(
             compiler_options=self._compiler_options)
-        self._save_executable(compiled)
+        # Only a program that XLA compiled here is kept: one that the compilation cache answered
+        # does not serialize whole again on every backend (XLA's CPU one leaves out its code).
+        if not _cache_hits.hit:
+          self._save_executable(compiled)
       except Exception as e:  # pylint: disable=broad-except  (trace as usual)
         log.warning("%s: the kept program did not compile, traced as usual (%s)", self.name,
                     type(e).__name__)
@@ -276,6 +281,7 @@ class Program:
     except Exception as e:  # pylint: disable=broad-except  (compile as usual)
       log.warning("%s: the kept executable did not load, compiled as usual (%s)", self.name,
                   type(e).__name__)
+      pathlib.Path(path).unlink(missing_ok=True)  # warned once, not at every later start
       return None
 
   def _save_executable(self, compiled):
@@ -291,6 +297,23 @@ class Program:
     except Exception as e:  # pylint: disable=broad-except  (the persistent cache still has it)
       log.warning("%s: the executable is not kept (%s: %s)", self.name, type(e).__name__,
                   str(e).splitlines()[0] if str(e) else "")
+
+
+class _CacheHits(threading.local):
+  """Per thread: the persistent compilation cache answered a compile since `hit` was last
+  cleared (JAX records the hit in the compiling thread)."""
+  hit = False
+
+
+_cache_hits = _CacheHits()
+
+
+def _on_event(event: str, **_):
+  if event == "/jax/compilation_cache/cache_hits":
+    _cache_hits.hit = True
+
+
+jax.monitoring.register_event_listener(_on_event)
 
 
 @functools.lru_cache(maxsize=1)
