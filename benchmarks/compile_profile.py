@@ -99,7 +99,11 @@ def main(argv=None) -> int:
   jax.config.update("jax_enable_compilation_cache", False)
   from train.envs import biped
 
-  env = biped.BipedEnv(args.robot)
+  import robots  # pylint: disable=g-import-not-at-top
+  try:
+    env = biped.BipedEnv(args.robot)
+  except (robots.RobotError, ValueError) as e:
+    p.error(str(e).splitlines()[0])
   print(f"{jax.devices()[0].device_kind}, {args.robot}, {args.num_envs} envs, "
         f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
   keys = jax.random.split(jax.random.PRNGKey(0), args.num_envs)
