@@ -112,8 +112,9 @@ class PPOConfig:
       time, so points of the curve are comparable).
     eval_length: env steps of an evaluation episode (0: `episode_length`); it succeeds when it
       does not terminate within them.
-    env_autotune: XLA's GEMM autotuning for the programs that step the env (the reset, the
-      rollout with its policy forward, the evaluator) on a GPU; the update keeps it either way.
+    env_autotune: XLA's GEMM autotuning for the programs that step the env (the rollout with
+      its policy forward, the evaluator, and on one device the reset) on a GPU; the update keeps
+      it either way.
       Their matrices are per env and small: on one H200 at 8192 Kangaroo envs the env step alone
       ran in 56.5 ms with autotuning and 57.1 ms without, and compiled in 51.0-54.8 s against
       45.3 s (`benchmarks/compile_profile.py`). Off (False) they compile at

@@ -114,12 +114,13 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
                                  int(ts.update_steps) if initial_state is not None else 0)
   # The two halves of an update compile ahead of time, side by side and beside the envs' reset
   # (XLA compiles off the GIL); on one device from the reset's shapes, before it has run.
+  env_options = env_compiler_options(cfg)
   if ppo.mesh is None:
     # With the persistent compilation cache on, the traced programs are kept beside it.
     key = traces.run_key(ppo_lib.config_to_dict(cfg), env)
     reset = traces.Program(jax.jit(ppo.reset), (reset_key,), "reset", traces.folder(), key,
-                           env_compiler_options(cfg))
-    compiles = start_compiles(ppo, ts, reset.out_shape, key, env_compiler_options(cfg))
+                           env_options)
+    compiles = start_compiles(ppo, ts, reset.out_shape, key, env_options)
     t_reset = time.perf_counter()
     rs = jax.block_until_ready(ppo.place(reset.compile()(reset_key)))
     reset_s = time.perf_counter() - t_reset
@@ -131,7 +132,7 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
     t_reset = time.perf_counter()
     rs = jax.block_until_ready(ppo.reset(reset_key))
     reset_s = time.perf_counter() - t_reset
-    compiles = start_compiles(ppo, ts, rs, rollout_options=env_compiler_options(cfg))
+    compiles = start_compiles(ppo, ts, rs, rollout_options=env_options)
   tracker = EpisodeTracker()
   history = []
   last_saved = int(ts.update_steps)
@@ -170,8 +171,8 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
     eval_args = ((ts.acting_policy, ts.normalizer), eval_key)
     # Traced (or loaded from disk) on the compile's own thread.
     return _BackgroundCompile(lambda: traces.Program(
-        evaluate_fn, eval_args, "evaluator", traces.folder(), key,
-        env_compiler_options(cfg)).compile(), "evaluator")
+        evaluate_fn, eval_args, "evaluator", traces.folder(), key, env_options).compile(),
+        "evaluator")
 
   if marks and marks[0] == 0:
     marks.pop(0)
