@@ -5,12 +5,15 @@ each alone (no persistent cache, one after the other) under `jax.profiler`, and 
 program, its compile wall time and the compiler's named phases that took longest (inclusive
 times; phases nest, so they overlap, and a phase run by several threads sums their times):
 HLO passes, autotuning, LLVM and PTX code generation. `--parts` adds the step's pieces (the
-physics' substeps, the two dynamics, the planner, one WBC QP), each compiled apart. The compiled
+physics' substeps, the two dynamics, the planner, one WBC QP), each compiled apart; `--training`
+adds the two halves of a training update at `train.run`'s defaults for the batch (BOR): the
+rollout (the env step and the policy's forward pass, scanned over the rollout) and the update,
+each compiled alone, as the trainer compiles them side by side with the reset. The compiled
 step then runs `--steps` times from the reset's state, so that a flag set that compiles faster is
 seen with what it costs at run time.
 
   XLA_FLAGS=... python benchmarks/compile_profile.py --robot kangaroo --num-envs 8192 \
-      [--parts] [--top 25] [--json FILE]
+      [--parts] [--training] [--top 25] [--json FILE]
 """
 
 from __future__ import annotations
@@ -86,6 +89,8 @@ def main(argv=None) -> int:
   p.add_argument("--robot", default="kangaroo")
   p.add_argument("--num-envs", type=int, default=8192)
   p.add_argument("--parts", action="store_true", help="also compile the step's pieces apart")
+  p.add_argument("--training", action="store_true",
+                 help="also compile the training update's rollout and update halves apart")
   p.add_argument("--top", type=int, default=25)
   p.add_argument("--steps", type=int, default=20,
                  help="time this many calls of the compiled step (0: none)")
@@ -132,6 +137,18 @@ def main(argv=None) -> int:
                  ("dynamics_pair", jax.jit(jax.vmap(dynamics)).lower(state)),
                  ("planner", jax.jit(jax.vmap(plan)).lower(state, dyn_true)),
                  ("wbc_qp", jax.jit(jax.vmap(qp)).lower(dyn_base, refs))]
+  if args.training:
+    from train import envs  # pylint: disable=g-import-not-at-top
+    from train import ppo as ppo_lib  # pylint: disable=g-import-not-at-top
+    from train import run as run_lib  # pylint: disable=g-import-not-at-top
+    cfg = run_lib.default_config(args.robot, "bor", {"num_envs": args.num_envs})
+    ppo = ppo_lib.make_ppo(envs.make(cfg.robot, cfg.env, residual=cfg.residual), cfg)
+    ts = jax.eval_shape(ppo.init, jax.random.PRNGKey(0))
+    rs = jax.eval_shape(ppo.reset, jax.random.PRNGKey(1))
+    rollout = jax.jit(ppo.rollout_step).lower(ts, rs)
+    out = jax.eval_shape(ppo.rollout_step, ts, rs)
+    programs += [("rollout_step", rollout),
+                 ("update_step", jax.jit(ppo.update_step).lower(ts, out[0], out[2]))]
   rows, compiled = [], {}
   for name, lowered in programs:
     row, compiled[name] = profile_compile(name, lowered, args.top)
