@@ -8,8 +8,8 @@ set -u
 OUT=${OUT:-/tmp/train_gpu}
 mkdir -p "$OUT"
 # train.params' GPU defaults, spelled out: 16 minibatches, the phased update (4 PPO epochs at the
-# adaptive step size, 8 supervised epochs).
-A="num_envs=8192,unroll_length=16,num_minibatches=16,supervision=phased,num_updates_per_batch=4,sup_updates_per_batch=8,learning_rate_schedule=adaptive,learning_rate=1e-5,min_learning_rate=1e-7,sup_learning_rate=5e-4"
+# adaptive step size, 12 supervised epochs).
+A="num_envs=8192,unroll_length=16,num_minibatches=16,supervision=phased,num_updates_per_batch=4,sup_updates_per_batch=12,learning_rate_schedule=adaptive,learning_rate=1e-5,min_learning_rate=1e-7,sup_learning_rate=5e-4"
 sets() { echo "$1" | tr ',' '\n' | sed 's/^/--set /' | tr '\n' ' '; }
 nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null
 quiet() { grep -v "Failed to import"; }

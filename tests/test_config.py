@@ -98,7 +98,7 @@ def test_batch_settings_follow_the_users_batch():
   large = params.ppo_defaults("kangaroo", "gpu")
   assert (large["unroll_length"], large["num_minibatches"], large["num_updates_per_batch"],
           large["sup_updates_per_batch"], large["supervision"], large["policy_ema"]) == (
-              16, 16, 4, 8, "phased", 0.8)
+              16, 16, 4, 12, "phased", 0.8)
   # A small batch on a GPU trains with the small batch's settings, as a CPU does.
   for small in (params.ppo_defaults("kangaroo", "gpu", 512),
                 params.ppo_defaults("kangaroo", "gpu", "512"),

@@ -135,7 +135,8 @@ def test_evaluator_compiles_after_the_first_update(monkeypatch):
   """The evaluator's background compile starts only once both halves of the update are
   compiled and the first update has run (so that neither a cold compile nor a warm load shares
   the first update's time), and the evaluations that fell due meanwhile still run, at their own
-  steps. The first update's row splits the time to it."""
+  steps. The first update's row splits the time to it; the reset compiles beside the rollout's
+  trace."""
   events = []
 
   class Recording(trainer._BackgroundCompile):  # pylint: disable=protected-access
@@ -156,8 +157,10 @@ def test_evaluator_compiles_after_the_first_update(monkeypatch):
                          progress_fn=lambda step, m: events.append(("progress", m.get("update"))))
   assert events.index(("start", "evaluator")) > max(events.index(("compiled", "rollout_step")),
                                                     events.index(("compiled", "update_step")))
-  # The fresh state initializes beside the programs' traces and compiles.
+  # The fresh state initializes beside the programs' traces and compiles, and the reset compiles
+  # while the rollout is traced.
   assert events.index(("start", "init")) < events.index(("start", "rollout_step"))
+  assert events.index(("start", "reset")) < events.index(("start", "rollout_step"))
   # The first update's row is reported before the evaluator starts (it ran without it).
   assert events.index(("progress", 1)) < events.index(("start", "evaluator"))
   first = next(m for m in result.metrics if m.get("update") == 1)

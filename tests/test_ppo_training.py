@@ -334,9 +334,9 @@ def test_phased_rl_term_improves_on_a_biased_oracle():
 def test_large_batch_defaults_per_sample_on_the_point_mass():
   """`train.params`' large-batch settings (the phased update) against the joint loss at 8 epochs
   that they replaced, and against the small-batch settings, after 262,144 samples of the
-  point-mass task (tiny networks, seed 0). Measured on seeds 0-2: 0.163-0.176 N against
+  point-mass task (tiny networks, seed 0). Measured on seeds 0-2: 0.133-0.151 N against
   0.209-0.243 N for the joint loss, and 0.042-0.047 N at 512 envs (docs/results.md, "Large
-  batches per sample, on the point mass"): per sample the large batch is 3.7-4x behind. The
+  batches per sample, on the point mass"): per sample the large batch is about 3.2x behind. The
   policy is scored with its last parameters (`policy_ema=0`): the large batch's average over
   about 5 updates does not change training, and after this run's 2 updates it would still weigh
   the initial actor by 0.64."""

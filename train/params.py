@@ -32,20 +32,22 @@ BIPED = {
 # epochs of 4 minibatches of 32-step sequences (64 Adam steps per rollout), which reached 85%
 # success after 3M steps at 512 envs. From 2048 envs on, 16-step sequences in 16 minibatches, and
 # the update in two phases (`supervision="phased"`): 4 PPO epochs on w_rl L_rl at rsl_rl's adaptive
-# step size (KL 0.01, from 1e-5, floor 1e-7), then 8 supervised epochs on w_sup L_sup at 5e-4.
-# At 8192 envs on one H100 that keeps PPO's clip fraction at 0.10-0.20 and KL near 0.01, where the
-# joint loss at 8 epochs (the earlier default) kept the clip fraction at 0.96-0.99 and the KL at
-# 7-18. The LSTM replay of those 192 Adam steps is unrolled (`replay_unroll`): the same
-# arithmetic, and the update at 8192 envs takes 358 ms instead of 808 ms on one H200. At 110,139
-# training steps/s on one H100, seed 0 reached 96.9% success after 55 s of training (6.0 M steps)
-# and seed 1 81.2% at 43 s, then 16.4% at 61 s. Evaluations and exports act with a Polyak
-# average of the actor over about 5 updates (`policy_ema` 0.8), which leaves training as it is:
-# the same seed 1 then scores 93.8% at 6.0 M steps where its last parameters score 16.4%, and
-# seed 2 98.4% (docs/results.md, "BOR at 8192 envs on one GPU").
+# step size (KL 0.01, from 1e-5, floor 1e-7), then 12 supervised epochs on w_sup L_sup at 5e-4.
+# At 8192 envs that keeps PPO's clip fraction at 0.10-0.21 and KL near 0.01, where the joint loss
+# at 8 epochs (the earlier default) kept the clip fraction at 0.96-0.99 and the KL at 7-18. The
+# LSTM replay of the update's Adam steps is unrolled (`replay_unroll`): the same arithmetic, and
+# the update takes 358 ms instead of 808 ms at 8 supervised epochs on one H200. The supervised
+# epochs set how fast BOR learns per sample: at 8192 envs on one H200, 8 of them reached
+# 70-79% success at 4.1 M steps (2 seeds, 110k training steps/s), 16 of them 92-97% (3 seeds, 93k
+# steps/s, under the 100k target), and 12 of them 98% at 4.1 M steps and 49 s of training (1 seed,
+# 101k steps/s). Evaluations and exports act with a Polyak average of the actor over about 5
+# updates (`policy_ema` 0.8), which leaves training as it is: at 8 supervised epochs, a seed whose
+# last parameters scored 16.4% at 6.0 M steps scored 93.8% with the average (docs/results.md,
+# "BOR at 8192 envs on one GPU").
 SMALL_BATCH = {"unroll_length": 32, "num_minibatches": 4, "num_updates_per_batch": 16,
                "learning_rate": 5e-4}
 LARGE_BATCH = {"unroll_length": 16, "num_minibatches": 16, "supervision": "phased",
-               "num_updates_per_batch": 4, "sup_updates_per_batch": 8, "replay_unroll": 16,
+               "num_updates_per_batch": 4, "sup_updates_per_batch": 12, "replay_unroll": 16,
                "learning_rate_schedule": "adaptive", "learning_rate": 1e-5,
                "min_learning_rate": 1e-7, "sup_learning_rate": 5e-4, "policy_ema": 0.8}
 LARGE_BATCH_FROM = 2048

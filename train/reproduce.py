@@ -11,8 +11,9 @@ Stages, in this order:
 * train: ResRL, IL, OR and BOR for every robot at β = 1, each with the defaults of `train.run`
   (`train.params` for the robot and the backend; no per-robot tuning), `--num-timesteps` steps
   (default: the paper's 10k episodes of 10 s = 20 M control steps) and `--set` on top, one run a
-  folder `DIR/runs/<robot>_<method>_s<seed>/`; each evaluates itself during training
-  (`DEFAULT_SETS`) for the training curves. A run whose `export/` holds at least that many
+  folder `DIR/runs/<robot>_<method>_s<seed>/`. The training curves come from its training
+  episodes; `--set num_evals=11` has each run evaluate itself during training, and the curves
+  then come from those evaluations (`DEFAULT_SETS`). A run whose `export/` holds at least that many
   steps is skipped; one with a saved config (and checkpoints) is resumed with `train.run --resume`;
   any other starts afresh. Runs go seed by seed (every robot and method at seed 0 first).
 * eval: the seven rows of Table III (Oracle, Base and MBC scripted; ResRL, IL, OR and BOR from
@@ -82,10 +83,13 @@ TERRAIN_METHODS = ("oracle", "il", "bor")
 STAGES = ("train", "eval", "tables", "figures")
 # Keys that this command sets itself: Tables III and IV are defined at β = 1 and per seed.
 RESERVED_KEYS = ("robot", "method", "seed", "num_timesteps", "env.beta")
-# Added to every run unless --set gives the key: evaluations with the paper's protocol at 0%,
-# 10%, ..., 100% of training (`trainer.eval_steps`), the points of the training curves. They do
-# not change what is learned.
-DEFAULT_SETS = ("num_evals=11",)
+# Added to every run unless --set gives the key: no evaluations during training. The training
+# curves come from the training episodes (`train.figures`); `--set num_evals=11` adds evaluations
+# with the paper's protocol at 0%, 10%, ..., 100% of training (`trainer.eval_steps`) and draws the
+# curves from them. Each evaluation (128 episodes of 5 s) takes 8.6-10.6 s of the run on one
+# H200 at 8192 envs, so 11 of them in each of the 24 runs would add about 40 minutes to the
+# reproduction; they do not change what is learned.
+DEFAULT_SETS = ("num_evals=0",)
 
 # The paper's Table III (all methods at β = 1): per robot and method, success rate (%), DCM
 # tracking (cm, mean, std), foot tracking (cm, mean, std) and return (x 10^3, without R_τ).

@@ -8,7 +8,8 @@ of SGD, Adam, the normalizer), `time/training_s` (the updates' own time so far),
 (to the first update) and `time/wall_s` (since `train` started). `steps_per_second` counts
 training only. The first update's row also splits `time/compile_s`: `time/init_s` (the training
 state's compile and init; on one device, on its own thread beside the traces), `time/reset_s`
-(the envs' reset, its compile or load included) and `time/rollout_compile_s` /
+(the envs' reset, its trace and compile or load included; on one device these run beside the
+traces of both halves) and `time/rollout_compile_s` /
 `time/update_compile_s` (each half's compile or load, side by side).
 """
 
@@ -118,11 +119,14 @@ def train(env, cfg: ppo_lib.PPOConfig, *,
   if ppo.mesh is None:
     # With the persistent compilation cache on, the traced programs are kept beside it.
     key = traces.run_key(ppo_lib.config_to_dict(cfg), env)
+    t_reset = time.perf_counter()
     reset = traces.Program(jax.jit(ppo.reset), (reset_key,), "reset", traces.folder(), key,
                            env_options)
+    # The reset compiles while the rollout and the update are traced here, so that its compile
+    # is mostly done before the rollout's, the longest, begins.
+    resetting = _BackgroundCompile(reset.compile, "reset")
     compiles = start_compiles(ppo, ts, reset.out_shape, key, env_options)
-    t_reset = time.perf_counter()
-    rs = jax.block_until_ready(ppo.place(reset.compile()(reset_key)))
+    rs = jax.block_until_ready(ppo.place(resetting.compiled()(reset_key)))
     reset_s = time.perf_counter() - t_reset
     if initial_state is None:
       ts = initializing.compiled()
