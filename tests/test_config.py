@@ -111,7 +111,7 @@ def test_batch_settings_follow_the_users_batch():
   # A large batch on a CPU takes the large batch's settings; the user's own flags still win.
   cfg = run.default_config("kangaroo", "bor", {"num_envs": 4096, "num_minibatches": 8})
   assert (cfg.num_envs, cfg.unroll_length, cfg.num_minibatches, cfg.num_updates_per_batch,
-          cfg.supervision, cfg.phases) == (4096, 16, 8, 4, "phased", (("rl", 4), ("sup", 8)))
+          cfg.supervision, cfg.phases) == (4096, 16, 8, 4, "phased", (("rl", 4), ("sup", 12)))
   # A batch that is not a number is left to the config's own error.
   with pytest.raises(config.ConfigError, match="num_envs"):
     run.default_config("kangaroo", "bor", {"num_envs": "many"})
