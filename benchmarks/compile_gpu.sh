@@ -29,6 +29,7 @@ flags_of() {
     autotune0) echo "--xla_gpu_autotune_level=0" ;;  # no GEMM / convolution autotuning
     autotune1) echo "--xla_gpu_autotune_level=1" ;;
     notriton) echo "--xla_gpu_enable_triton_gemm=false" ;;
+    nocmdbuf) echo "--xla_gpu_enable_command_buffer=" ;;  # no CUDA graphs (loops run op by op)
     *) echo "compile_gpu.sh: unknown flag set $1" >&2; return 1 ;;
   esac
 }
