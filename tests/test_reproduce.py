@@ -77,6 +77,11 @@ def test_command_line_seeds_order_and_train_argv(tmp_path):
   assert argv[argv.index("--beta") + 1] == "1.0" and argv[argv.index("--seed") + 1] == "2"
   assert argv[argv.index("--compile-cache") + 1] == opts.compile_cache
   assert reproduce.train_argv(opts, run, "train")[-1] == "--overwrite"
+  # No evaluations during training unless --set asks for them (the curves then come from them).
+  assert argv[argv.index("num_evals=0") - 1] == "--set"
+  evaluated = reproduce.parse_args(["--out", str(tmp_path), "--set", "num_evals=11"])
+  ev_argv = reproduce.train_argv(evaluated, run, "train")
+  assert "num_evals=11" in ev_argv and "num_evals=0" not in ev_argv
   for flags, words in ((["--set", "env.beta=0.5"], "this command sets it"),
                        (["--robots", "atlas"], "is not one of"),
                        (["--betas", "0.5,3"], "lies outside"),
