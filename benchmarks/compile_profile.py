@@ -109,6 +109,13 @@ def main(argv=None) -> int:
     env = biped.BipedEnv(args.robot)
   except (robots.RobotError, ValueError) as e:
     p.error(str(e).splitlines()[0])
+  if args.training:  # checked before anything is traced
+    from train import config as config_lib  # pylint: disable=g-import-not-at-top
+    from train import run as run_lib  # pylint: disable=g-import-not-at-top
+    try:
+      cfg = run_lib.default_config(args.robot, "bor", {"num_envs": args.num_envs})
+    except config_lib.ConfigError as e:
+      p.error(f"--training: {str(e).splitlines()[0]}")
   print(f"{jax.devices()[0].device_kind}, {args.robot}, {args.num_envs} envs, "
         f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
   keys = jax.random.split(jax.random.PRNGKey(0), args.num_envs)
@@ -140,15 +147,13 @@ def main(argv=None) -> int:
   if args.training:
     from train import envs  # pylint: disable=g-import-not-at-top
     from train import ppo as ppo_lib  # pylint: disable=g-import-not-at-top
-    from train import run as run_lib  # pylint: disable=g-import-not-at-top
-    cfg = run_lib.default_config(args.robot, "bor", {"num_envs": args.num_envs})
     ppo = ppo_lib.make_ppo(envs.make(cfg.robot, cfg.env, residual=cfg.residual), cfg)
     ts = jax.eval_shape(ppo.init, jax.random.PRNGKey(0))
     rs = jax.eval_shape(ppo.reset, jax.random.PRNGKey(1))
-    rollout = jax.jit(ppo.rollout_step).lower(ts, rs)
+    # The trainer's own jitted halves, lowered as they are.
     out = jax.eval_shape(ppo.rollout_step, ts, rs)
-    programs += [("rollout_step", rollout),
-                 ("update_step", jax.jit(ppo.update_step).lower(ts, out[0], out[2]))]
+    programs += [("rollout_step", ppo.rollout_step.lower(ts, rs)),
+                 ("update_step", ppo.update_step.lower(ts, out[0], out[2]))]
   rows, compiled = [], {}
   for name, lowered in programs:
     row, compiled[name] = profile_compile(name, lowered, args.top)

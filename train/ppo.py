@@ -118,7 +118,8 @@ class PPOConfig:
       Their matrices are per env and small: on one H200 at 8192 Kangaroo envs the env step alone
       ran in 56.5 ms with autotuning and 57.1 ms without, and compiled in 51.0-54.8 s against
       45.3 s (`benchmarks/compile_profile.py`). Off (False) they compile at
-      `xla_gpu_autotune_level=0`.
+      `xla_gpu_autotune_level=0`; in a whole training run on one H200 that reached the first
+      update no sooner (97.6 s cold against 96.0 s) and trained 3% slower, hence the default.
     seed: PRNG seed.
     network: actor/critic sizes.
     env: the env's config (`train.envs.default_config(robot)`; e.g. `EnvConfig(beta=1.0)`),
