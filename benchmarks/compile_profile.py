@@ -91,6 +91,9 @@ def main(argv=None) -> int:
   p.add_argument("--parts", action="store_true", help="also compile the step's pieces apart")
   p.add_argument("--training", action="store_true",
                  help="also compile the training update's rollout and update halves apart")
+  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                 help="with --training: a config override of train.run's (repeatable), e.g. "
+                      "rollout_loop=host")
   p.add_argument("--top", type=int, default=25)
   p.add_argument("--steps", type=int, default=20,
                  help="time this many calls of the compiled step (0: none)")
@@ -113,7 +116,10 @@ def main(argv=None) -> int:
     from train import config as config_lib  # pylint: disable=g-import-not-at-top
     from train import run as run_lib  # pylint: disable=g-import-not-at-top
     try:
-      cfg = run_lib.default_config(args.robot, "bor", {"num_envs": args.num_envs})
+      sets = dict(kv.split("=", 1) for kv in args.set if "=" in kv)
+      if len(sets) != len(args.set):
+        p.error(f"--set takes KEY=VALUE, got {[kv for kv in args.set if '=' not in kv]}")
+      cfg = run_lib.default_config(args.robot, "bor", {"num_envs": args.num_envs, **sets})
     except config_lib.ConfigError as e:
       p.error(f"--training: {str(e).splitlines()[0]}")
   print(f"{jax.devices()[0].device_kind}, {args.robot}, {args.num_envs} envs, "
@@ -150,10 +156,21 @@ def main(argv=None) -> int:
     ppo = ppo_lib.make_ppo(envs.make(cfg.robot, cfg.env, residual=cfg.residual), cfg)
     ts = jax.eval_shape(ppo.init, jax.random.PRNGKey(0))
     rs = jax.eval_shape(ppo.reset, jax.random.PRNGKey(1))
-    # The trainer's own jitted halves, lowered as they are.
+    # The trainer's own jitted halves, lowered as they are (with `--set rollout_loop=host`,
+    # the rollout's one-step program and its stacking program).
     out = jax.eval_shape(ppo.rollout_step, ts, rs)
-    programs += [("rollout_step", ppo.rollout_step.lower(ts, rs)),
-                 ("update_step", ppo.update_step.lower(ts, out[0], out[2]))]
+    host = ppo.host_rollout
+    if host is None:
+      programs.append(("rollout_step", ppo.rollout_step.lower(ts, rs)))
+    else:
+      act_args = (ts.params["policy"], ts.normalizer, ts.rng, rs,
+                  jax.ShapeDtypeStruct((), jnp.int32))
+      _, transition, stats = jax.eval_shape(host.act, *act_args)
+      programs += [("rollout_act", jax.jit(host.act).lower(*act_args)),
+                   ("rollout_finish", jax.jit(host.finish).lower(
+                       rs.carry, rs.episode_start, (transition,) * host.unroll_length,
+                       (stats,) * host.unroll_length))]
+    programs.append(("update_step", ppo.update_step.lower(ts, out[0], out[2])))
   rows, compiled = [], {}
   for name, lowered in programs:
     row, compiled[name] = profile_compile(name, lowered, args.top)

@@ -56,6 +56,7 @@ def test_one_path_reaches_every_layer():
     ("env.episode_seconds", "-1", "episode_seconds must be > 0"),
     ("env.rewards.dcm", "1,2,3", "must be a (weight, lambda) pair"),
     ("env_kwargs.beta", "1", "unknown config key 'env_kwargs.beta'"),
+    ("rollout_loop", "python", "rollout_loop must be one of ('scan', 'host')"),
 ])
 def test_unknown_keys_and_bad_values_are_one_line_errors(key, value, words):
   with pytest.raises(config.ConfigError) as e:

@@ -111,6 +111,40 @@ def _tiny_ppo(**overrides):
   return ppo_lib.make_ppo(ClockEnv(), cfg), cfg
 
 
+def test_a_host_stepped_rollout_computes_the_scans_rollout():
+  """`rollout_loop="host"` (T calls of one env step, then a stacking program) gives the scan's
+  rollout, states and stats, jitted or compiled ahead of time as the trainer does, and the same
+  update from them."""
+  from train import trainer  # pylint: disable=import-outside-toplevel
+  (scan, cfg), (host, _) = _tiny_ppo(), _tiny_ppo(rollout_loop="host")
+  assert scan.host_rollout is None and host.host_rollout is not None
+  ts = scan.init(jax.random.PRNGKey(0))
+  ts = ts.replace(params={**ts.params,
+                          "policy": jax.tree.map(lambda x: 3.0 * x, ts.params["policy"])})
+  rs = scan.reset(jax.random.PRNGKey(1))
+  close = lambda a, b: jax.tree.map(
+      lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6,
+                                              atol=1e-6), a, b)
+  want_rs = rs
+  compiled = trainer.compile_steps(host, ts, rs)
+  for _ in range(2):  # the second starts mid-episode, from non-zero carries
+    want, want_rs2, want_stats = scan.rollout_step(ts, want_rs)
+    got = host.rollout_step(ts, want_rs)
+    got_c = compiled[0](ts, want_rs)
+    for g in (got, got_c):
+      assert jax.tree.structure(g) == jax.tree.structure((want, want_rs2, want_stats))
+      close(g, (want, want_rs2, want_stats))
+    assert float(want_stats["done"]) > 0  # episodes ended inside the rollout
+    want_rs = want_rs2
+  # Different keys give a different rollout (so the comparison above can fail).
+  other = host.rollout_step(ts.replace(rng=jax.random.PRNGKey(5)), rs)[0]
+  assert not np.allclose(other.transitions.action, scan.rollout_step(ts, rs)[0].transitions.action)
+  ts_scan, m_scan = scan.update_step(ts, *scan.rollout_step(ts, rs)[::2])
+  ts_host, m_host = compiled[1](ts, *compiled[0](ts, rs)[::2])
+  close(m_host, m_scan)
+  close(ts_host.params, ts_scan.params)
+
+
 @pytest.mark.slow
 def test_carry_resets_exactly_at_episode_starts_and_stored_carries_align():
   ppo, cfg = _tiny_ppo()

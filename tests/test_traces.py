@@ -163,8 +163,10 @@ def test_the_run_key_leaves_out_only_the_host_loops_fields(monkeypatch, tmp_path
     assert traces.run_key({**cfg, name: value}, Env(None)) != key, name
 
 
+@pytest.mark.parametrize("rollout_loop", ["scan", "host"])
 def test_a_second_training_run_loads_every_program_and_trains_the_same(tmp_path, monkeypatch,
-                                                                       empty_compile_cache):
+                                                                       empty_compile_cache,
+                                                                       rollout_loop):
   monkeypatch.setattr(traces, "folder", lambda: str(tmp_path))
   loaded = []
   original = traces.Program.__init__
@@ -185,17 +187,18 @@ def test_a_second_training_run_loads_every_program_and_trains_the_same(tmp_path,
   monkeypatch.setattr(traces.Program, "compile", compile_spy)
   cfg = ppo_lib.make_config("bor", num_envs=4, unroll_length=8, num_minibatches=2,
                             episode_length=20, num_timesteps=4 * 8 * 2, num_evals=2,
-                            eval_episodes=4, eval_length=10,
+                            eval_episodes=4, eval_length=10, rollout_loop=rollout_loop,
                             **{"network.lstm_sizes": (16, 16),
                                "network.policy_hidden_sizes": (32,),
                                "network.value_hidden_sizes": (32, 32)})
   env = envs.make("point_mass_oracle", residual=cfg.residual)
   first = trainer.train(env, cfg)
-  names = ["evaluator", "reset", "rollout_step", "update_step"]
+  rollout = ["rollout_act", "rollout_finish"] if rollout_loop == "host" else ["rollout_step"]
+  names = sorted(["evaluator", "reset", "update_step"] + rollout)
   assert sorted(loaded) == [(n, False) for n in names]
   assert sorted(executables) == [(n, False) for n in names]
-  assert len(_files(tmp_path)) == 4
-  assert len(list(tmp_path.glob(f"*{traces.EXECUTABLE_SUFFIX}"))) == 4
+  assert len(_files(tmp_path)) == len(names)
+  assert len(list(tmp_path.glob(f"*{traces.EXECUTABLE_SUFFIX}"))) == len(names)
   loaded.clear()
   executables.clear()
   second = trainer.train(env, cfg)

@@ -22,12 +22,14 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 import math
 from typing import Any, Callable, Dict, Mapping, NamedTuple, Optional, Sequence
 
 from flax import struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from train import config as config_lib
@@ -112,6 +114,13 @@ class PPOConfig:
       time, so points of the curve are comparable).
     eval_length: env steps of an evaluation episode (0: `episode_length`); it succeeds when it
       does not terminate within them.
+    rollout_loop: how a rollout's T env steps run. "scan": one program, a `lax.scan` over the
+      T steps (with the policy's forward pass). "host": one compiled step of every env (and the
+      policy) that the host calls T times, and a small program that stacks the T transitions
+      into the [T, B, ...] rollout; the arithmetic is the scan's, and the update's program is
+      the same. A loop in XLA costs compile time of its own: on the CPU the wrapped env step
+      compiled in 33.4 s and 16 of them in a `lax.scan` in 42.0 s (docs/results.md, "The
+      training update's two halves alone"). With several devices the scan is used.
     env_autotune: XLA's GEMM autotuning for the programs that step the env (the rollout with
       its policy forward, the evaluator, and on one device the reset) on a GPU; the update keeps
       it either way.
@@ -162,6 +171,7 @@ class PPOConfig:
   num_evals: int = 0
   eval_episodes: int = 128
   eval_length: int = 0
+  rollout_loop: str = "scan"
   env_autotune: bool = True
   seed: int = 0
   network: networks_lib.NetworkConfig = networks_lib.NetworkConfig()
@@ -183,6 +193,9 @@ class PPOConfig:
     if self.supervision not in SUPERVISION:
       raise ValueError(f"PPOConfig.supervision must be one of {SUPERVISION}, got "
                        f"{self.supervision!r}")
+    if self.rollout_loop not in ROLLOUT_LOOPS:
+      raise ValueError(f"PPOConfig.rollout_loop must be one of {ROLLOUT_LOOPS}, got "
+                       f"{self.rollout_loop!r}")
     if self.learning_rate_schedule not in LR_SCHEDULES:
       raise ValueError(f"PPOConfig.learning_rate_schedule must be one of {LR_SCHEDULES}, got "
                        f"{self.learning_rate_schedule!r}")
@@ -227,6 +240,7 @@ class PPOConfig:
 
 LR_SCHEDULES = ("fixed", "adaptive")
 SUPERVISION = ("joint", "phased")
+ROLLOUT_LOOPS = ("scan", "host")
 # The adaptive schedule's bounds and factor (rsl_rl's).
 LR_MIN, LR_MAX, LR_FACTOR = 1e-5, 1e-2, 1.5  # LR_MIN: `PPOConfig.min_learning_rate`'s default
 
@@ -340,6 +354,8 @@ class PPO(NamedTuple):
       `unroll` is the per-device function (call it inside `shard_map`).
     place: `(TrainingState) -> TrainingState` on the devices `rollout_step` expects (e.g. a
       restored checkpoint; replicated over the mesh); identity on one device.
+    host_rollout: with `PPOConfig.rollout_loop="host"`, the `HostRollout` whose programs
+      `rollout_step` calls (the trainer compiles them ahead of time); None with the scan.
   """
   networks: networks_lib.PPONetworks
   env: Any
@@ -351,6 +367,7 @@ class PPO(NamedTuple):
   update_step: Callable
   mesh: Optional[jax.sharding.Mesh] = None
   place: Callable = lambda ts: ts
+  host_rollout: Optional["HostRollout"] = None
 
   def training_step(self, ts: "TrainingState", rs: "RolloutState"):
     """One whole update: `(TrainingState, RolloutState) -> (TrainingState, RolloutState,
@@ -474,6 +491,30 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
     return RolloutState(env_state, networks_lib.init_carry(cfg.network, (cfg.num_envs,)),
                         jnp.ones((cfg.num_envs,)))
 
+  def act(policy_params, normalizer, carry, key_t, axis_name=None):
+    """One env step of the B envs with the policy's sampled action: `carry` = (env state,
+    policy carry, episode start) before it and after it, with its transition and stats ([B])."""
+    env_state, policy_carry, start = carry
+    policy_carry = networks_lib.reset_carry(policy_carry, start, cfg.network)
+    obs = networks_lib.normalize(normalizer["state"], env_state.obs["state"],
+                                 cfg.network.obs_clip)
+    policy_carry, mean, log_std = nets.actor.apply(policy_params, policy_carry, obs)
+    action = mean + jnp.exp(log_std) * parallel.action_noise(key_t, mean.shape, axis_name)
+    next_state = train_env.step(env_state, action)
+    truncation = next_state.info["truncation"]
+    transition = losses.Transition(
+        obs=env_state.obs, action=action, reward=next_state.reward,
+        termination=next_state.done * (1.0 - truncation), truncation=truncation,
+        episode_start=start,
+        behavior_log_prob=networks_lib.gaussian_log_prob(action, mean, log_std),
+        sup_target=sup_target(env_state.info, cfg.residual))
+    ep = next_state.info["episode_metrics"]
+    success = next_state.metrics["success"] if "success" in next_state.metrics else truncation
+    stats = {"done": next_state.done, "return": ep["return"] * next_state.done,
+             "length": ep["length"] * next_state.done, "success": success * next_state.done}
+    stats.update({k: next_state.metrics[k] for k in ROLLOUT_MEANS if k in next_state.metrics})
+    return (next_state, policy_carry, next_state.done), (transition, stats)
+
   def unroll(policy_params, normalizer, rollout_state: RolloutState, key: jax.Array,
              axis_name: Optional[str] = None):
     """T env steps of the B envs; returns ([T, B] rollout, new state, episode stats).
@@ -481,36 +522,30 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
     With `axis_name` (inside `shard_map`), B is this device's envs and the action noise is its
     rows of the whole batch's noise; the stats are this device's sums.
     """
-    def step(carry, key_t):
-      env_state, policy_carry, start = carry
-      policy_carry = networks_lib.reset_carry(policy_carry, start, cfg.network)
-      obs = networks_lib.normalize(normalizer["state"], env_state.obs["state"],
-                                   cfg.network.obs_clip)
-      policy_carry, mean, log_std = nets.actor.apply(policy_params, policy_carry, obs)
-      action = mean + jnp.exp(log_std) * parallel.action_noise(key_t, mean.shape, axis_name)
-      next_state = train_env.step(env_state, action)
-      truncation = next_state.info["truncation"]
-      transition = losses.Transition(
-          obs=env_state.obs, action=action, reward=next_state.reward,
-          termination=next_state.done * (1.0 - truncation), truncation=truncation,
-          episode_start=start,
-          behavior_log_prob=networks_lib.gaussian_log_prob(action, mean, log_std),
-          sup_target=sup_target(env_state.info, cfg.residual))
-      ep = next_state.info["episode_metrics"]
-      success = next_state.metrics["success"] if "success" in next_state.metrics else truncation
-      stats = {"done": next_state.done, "return": ep["return"] * next_state.done,
-               "length": ep["length"] * next_state.done, "success": success * next_state.done}
-      stats.update({k: next_state.metrics[k] for k in ROLLOUT_MEANS if k in next_state.metrics})
-      return (next_state, policy_carry, next_state.done), (transition, stats)
-
     env_state, carry, start = rollout_state
     # Stored carry = the one step 0 consumes, so replay starts exactly where the rollout did.
     initial_carry = networks_lib.reset_carry(carry, start, cfg.network)
+    step = lambda c, k: act(policy_params, normalizer, c, k, axis_name)
     (env_state, carry, start), (transitions, stats) = jax.lax.scan(
         step, (env_state, initial_carry, start), jax.random.split(key, cfg.unroll_length))
     rollout = losses.Rollout(transitions, initial_carry, env_state.obs)
     stats = jax.tree.map(jnp.sum, stats)
     return rollout, RolloutState(env_state, carry, start), stats
+
+  def host_act(policy_params, normalizer, rng, rollout_state: RolloutState, t):
+    """Step `t` of `unroll` (its key from the update's `rng`, as `make_steps` splits it):
+    (new state, its transition, its stats summed over the envs)."""
+    _, k_unroll, _ = jax.random.split(rng, 3)
+    key_t = jax.random.split(k_unroll, cfg.unroll_length)[t]
+    carry, (transition, stats) = act(policy_params, normalizer, tuple(rollout_state), key_t)
+    return RolloutState(*carry), transition, jax.tree.map(jnp.sum, stats)
+
+  def host_finish(carry, start, transitions, stats):
+    """The T steps of `host_act` as `unroll`'s rollout parts: ([T, B] transitions, the
+    initial carry, the stats summed over the steps)."""
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *transitions)
+    total = jax.tree.map(lambda *x: functools.reduce(jnp.add, x), *stats)
+    return stacked, networks_lib.reset_carry(carry, start, cfg.network), total
 
   grad_fn = jax.value_and_grad(losses.compute_loss, has_aux=True)
 
@@ -613,10 +648,48 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
     device = jax.devices()[0]
     place = lambda tree: jax.device_put(tree, device)
     init_jit, reset_jit = jax.jit(init), jax.jit(reset)
+    host_rollout = None
+    if cfg.rollout_loop == "host":
+      host_rollout = HostRollout(host_act, host_finish, cfg.unroll_length)
+      rollout_step = host_rollout.compose(jax.jit(host_act), jax.jit(host_finish))
+    else:
+      rollout_step = jax.jit(rollout_step)
     return PPO(nets, train_env, optimizer, lambda key: place(init_jit(key)),
-               lambda key: place(reset_jit(key)), unroll, jax.jit(rollout_step),
-               jax.jit(update_step), place=place)
+               lambda key: place(reset_jit(key)), unroll, rollout_step,
+               jax.jit(update_step), place=place, host_rollout=host_rollout)
+  if cfg.rollout_loop != "scan":
+    logging.getLogger(__name__).warning(
+        "rollout_loop=%r runs on one device; training on %d devices scans the rollout",
+        cfg.rollout_loop, num_shards)
   return parallel.data_parallel(PPO(nets, train_env, optimizer, init, reset, unroll, None, None),
                                 cfg, devices, make_steps, RolloutState)
 
 
+
+
+class HostRollout(NamedTuple):
+  """A rollout that the host steps (`PPOConfig.rollout_loop="host"`): `act` is
+  `(policy_params, normalizer, rng, RolloutState, t) -> (RolloutState, Transition, stats)`, one
+  env step of every env, and `finish` is `(carry, episode_start, (Transition,) * T,
+  (stats,) * T) -> ([T, B] Transition, initial carry, stats)`; both pure, to jit or compile."""
+  act: Callable
+  finish: Callable
+  unroll_length: int
+
+  def compose(self, act: Callable, finish: Callable) -> Callable:
+    """`rollout_step` from the callables `act` and `finish` (jitted or compiled):
+    `(TrainingState, RolloutState) -> (Rollout, RolloutState, stats)`, as the scan's."""
+    steps = [np.int32(t) for t in range(self.unroll_length)]
+
+    def rollout_step(ts: TrainingState, rs: RolloutState):
+      policy_params, normalizer, rng = ts.params["policy"], ts.normalizer, ts.rng
+      first, transitions, stats = rs, [], []
+      for t in steps:  # dispatched asynchronously: the host runs ahead of the device
+        rs, transition, s = act(policy_params, normalizer, rng, rs, t)
+        transitions.append(transition)
+        stats.append(s)
+      stacked, initial_carry, total = finish(first.carry, first.episode_start,
+                                             tuple(transitions), tuple(stats))
+      return losses.Rollout(stacked, initial_carry, rs.env_state.obs), rs, total
+
+    return rollout_step

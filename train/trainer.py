@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from train import evaluator as evaluator_lib
+from train import losses
 from train import networks as networks_lib
 from train import ppo as ppo_lib
 from train import traces
@@ -291,14 +292,56 @@ def start_compiles(ppo: ppo_lib.PPO, ts: ppo_lib.TrainingState, rs: ppo_lib.Roll
   kept on disk (`train.traces`) and a later run with the same key does not trace them again.
   `rollout_options`: XLA's options for the rollout (`env_compiler_options`)."""
   folder = traces.folder() if trace_key is not None else None
-  rollout = traces.Program(ppo.rollout_step, (ts, rs), "rollout_step", folder, trace_key,
-                           rollout_options)
-  # XLA compiles off the GIL: the update's trace runs meanwhile.
-  rollout_compile = _BackgroundCompile(rollout.compile, "rollout_step")
-  rollout_shape = rollout.out_shape
+  if ppo.host_rollout is not None:
+    rollout_compile, rollout_shape = _start_host_rollout(ppo.host_rollout, ts, rs, folder,
+                                                         trace_key, rollout_options)
+  else:
+    rollout = traces.Program(ppo.rollout_step, (ts, rs), "rollout_step", folder, trace_key,
+                             rollout_options)
+    # XLA compiles off the GIL: the update's trace runs meanwhile.
+    rollout_compile = _BackgroundCompile(rollout.compile, "rollout_step")
+    rollout_shape = rollout.out_shape
   update = traces.Program(ppo.update_step, (ts, rollout_shape[0], rollout_shape[2]),
                           "update_step", folder, trace_key)
   return rollout_compile, _BackgroundCompile(update.compile, "update_step")
+
+
+def _start_host_rollout(host: ppo_lib.HostRollout, ts, rs, folder, trace_key, options):
+  """Background compiles of a host-stepped rollout's two programs (`ppo.HostRollout`): a
+  `_Joined` whose `.compiled()` is `rollout_step`, and the rollout's output shapes."""
+  act_args = (ts.params["policy"], ts.normalizer, ts.rng, rs,
+              jax.ShapeDtypeStruct((), jnp.int32))
+  act = traces.Program(jax.jit(host.act), act_args, "rollout_act", folder, trace_key, options)
+  act_compile = _BackgroundCompile(act.compile, "rollout_act")
+  rs_shape, transition, stats = act.out_shape
+  steps = host.unroll_length
+  finish = traces.Program(jax.jit(host.finish), (rs.carry, rs.episode_start, (transition,) * steps,
+                                        (stats,) * steps), "rollout_finish", folder, trace_key)
+  finish_compile = _BackgroundCompile(finish.compile, "rollout_finish")
+  stacked, initial_carry, total = finish.out_shape
+  shape = (losses.Rollout(stacked, initial_carry, rs_shape.env_state.obs), rs_shape,
+           total)
+  joined = _Joined(lambda act_c, finish_c: host.compose(act_c, finish_c),
+                   act_compile, finish_compile)
+  return joined, shape
+
+
+class _Joined:
+  """Background compiles whose results `combine(*results)` joins, as one `_BackgroundCompile`
+  (its `compile_s` is the longest's)."""
+
+  def __init__(self, combine: Callable, *parts: "_BackgroundCompile"):
+    self._combine, self._parts = combine, parts
+
+  @property
+  def compile_s(self) -> float:
+    return max(p.compile_s for p in self._parts)
+
+  def ready(self) -> bool:
+    return all(p.ready() for p in self._parts)
+
+  def compiled(self):
+    return self._combine(*(p.compiled() for p in self._parts))
 
 
 def compile_steps(ppo: ppo_lib.PPO, ts: ppo_lib.TrainingState, rs: ppo_lib.RolloutState):
