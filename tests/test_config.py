@@ -92,6 +92,11 @@ def test_backend_defaults_differ_and_flags_win():
   from train import params
   gpu = params.ppo_defaults("kangaroo", "gpu")
   assert gpu["num_envs"] >= 2048 and params.ppo_defaults("kangaroo", "cpu")["num_envs"] <= 16
+  # An accelerator steps the rollout from the host, at any batch and for any env; a CPU scans.
+  for robot, batch in (("kangaroo", None), ("kangaroo", 512), ("point_mass_oracle", None)):
+    assert params.ppo_defaults(robot, "gpu", batch)["rollout_loop"] == "host"
+    assert "rollout_loop" not in params.ppo_defaults(robot, "cpu", batch)
+  assert cpu.rollout_loop == "scan"
 
 
 def test_batch_settings_follow_the_users_batch():

@@ -55,6 +55,14 @@ LARGE_BATCH_FROM = 2048
 # Per backend, the batch: a CPU trains a handful of envs, a GPU thousands.
 BIPED_NUM_ENVS = {"cpu": 8, "gpu": 8192}
 
+# Per backend, for every env: an accelerator steps the rollout from the host (one compiled env
+# step called T times, `PPOConfig.rollout_loop`), which XLA compiles faster than the scan of T
+# steps: on one H200 at 8192 Kangaroo envs the first update came 66.5 s after the trainer's
+# start cold and 4.5 s warm, against 98.8 s cold with the scan, at the same training throughput
+# (98,352 against 96,841 steps/s). A CPU keeps the scan: there both reached the first update in
+# 82-86 s cold (docs/results.md, "The rollout stepped from the host").
+ACCELERATOR = {"rollout_loop": "host"}
+
 
 def batch_defaults(num_envs: int) -> Dict[str, Any]:
   """The rollout, minibatch, epoch and step-size settings for a batch of `num_envs` envs."""
@@ -63,8 +71,9 @@ def batch_defaults(num_envs: int) -> Dict[str, Any]:
 
 def ppo_defaults(robot: str, backend: str | None = None,
                  num_envs: Any = None) -> Dict[str, Any]:
-  """`PPOConfig` overrides (dotted keys) for env `robot` on JAX backend `backend` ({} for an env
-  without recommended settings). Every biped (a `robots` name or an MJCF path) shares one set.
+  """`PPOConfig` overrides (dotted keys) for env `robot` on JAX backend `backend` (for an env
+  without recommended settings, only the backend's `ACCELERATOR` ones). Every biped (a `robots`
+  name or an MJCF path) shares one set.
 
   Args:
     robot: env name.
@@ -73,9 +82,10 @@ def ppo_defaults(robot: str, backend: str | None = None,
     num_envs: the user's batch, if they chose one: the batch settings follow it (an int, or a
       string of one; anything else is left to the config's validation).
   """
+  accelerator = ACCELERATOR if backend not in (None, "cpu") else {}
   if not envs.is_biped(robot):
-    return {}
-  out = dict(BIPED)
+    return dict(accelerator)
+  out = {**BIPED, **accelerator}
   if backend is None and num_envs is None:
     return out
   try:

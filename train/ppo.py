@@ -1,8 +1,9 @@
 """Recurrent PPO with the oracle-supervised loss (paper, "Supervised Loss", eqs. 8-9).
 
 One update:
-  1. Roll the LSTM actor through B envs for `unroll_length` = T steps (`lax.scan`), storing each
-     sequence's initial carry; the carry is zeroed exactly where an episode starts.
+  1. Roll the LSTM actor through B envs for `unroll_length` = T steps (`lax.scan`, or T calls
+     of one compiled step with `rollout_loop="host"`), storing each sequence's initial carry;
+     the carry is zeroed exactly where an episode starts.
   2. GAE value targets and advantages from the critic as it was before the update (fixed for all
      epochs, as in rsl_rl), then `num_updates_per_batch` epochs (`lax.scan`), each shuffling the
      B sequences over envs (never across time) into `num_minibatches` minibatches (`lax.scan`),
