@@ -163,10 +163,11 @@ def main(argv=None) -> int:
     if host is None:
       programs.append(("rollout_step", ppo.rollout_step.lower(ts, rs)))
     else:
-      act_args = (ts.params["policy"], ts.normalizer, ts.rng, rs,
+      act_args = (ts.params["policy"], ts.normalizer, ts.rng, *rs,
                   jax.ShapeDtypeStruct((), jnp.int32))
       _, transition, stats = jax.eval_shape(host.act, *act_args)
-      programs += [("rollout_act", jax.jit(host.act).lower(*act_args)),
+      act = jax.jit(host.act, donate_argnums=ppo_lib.ACT_DONATE)
+      programs += [("rollout_act", act.lower(*act_args)),
                    ("rollout_finish", jax.jit(host.finish).lower(
                        rs.carry, rs.episode_start, (transition,) * host.unroll_length,
                        (stats,) * host.unroll_length))]

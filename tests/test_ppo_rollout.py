@@ -130,7 +130,14 @@ def test_a_host_stepped_rollout_computes_the_scans_rollout():
   for _ in range(2):  # the second starts mid-episode, from non-zero carries
     want, want_rs2, want_stats = scan.rollout_step(ts, want_rs)
     got = host.rollout_step(ts, want_rs)
-    got_c = compiled[0](ts, want_rs)
+    given = jax.tree.map(jnp.copy, want_rs)
+    got_c = compiled[0](ts, given)
+    # The compiled step takes the env state as donated (the jitted one keeps it): XLA reuses
+    # the buffers of its data (those of a few scalar fields, which other outputs of the same
+    # shape take, may stay), never those of the carry or the episode starts.
+    assert all(x.is_deleted() for x in jax.tree.leaves(given.env_state.data))
+    assert not any(x.is_deleted() for x in jax.tree.leaves((given.carry, given.episode_start)))
+    assert not any(x.is_deleted() for x in jax.tree.leaves(want_rs))
     for g in (got, got_c):
       assert jax.tree.structure(g) == jax.tree.structure((want, want_rs2, want_stats))
       close(g, (want, want_rs2, want_stats))
@@ -140,7 +147,7 @@ def test_a_host_stepped_rollout_computes_the_scans_rollout():
   other = host.rollout_step(ts.replace(rng=jax.random.PRNGKey(5)), rs)[0]
   assert not np.allclose(other.transitions.action, scan.rollout_step(ts, rs)[0].transitions.action)
   ts_scan, m_scan = scan.update_step(ts, *scan.rollout_step(ts, rs)[::2])
-  ts_host, m_host = compiled[1](ts, *compiled[0](ts, rs)[::2])
+  ts_host, m_host = compiled[1](ts, *compiled[0](ts, jax.tree.map(jnp.copy, rs))[::2])
   close(m_host, m_scan)
   close(ts_host.params, ts_scan.params)
 

@@ -242,6 +242,9 @@ class PPOConfig:
 LR_SCHEDULES = ("fixed", "adaptive")
 SUPERVISION = ("joint", "phased")
 ROLLOUT_LOOPS = ("scan", "host")
+# The argument of `HostRollout.act` that the trainer's compiled step takes as donated: the env
+# state (333 MiB in 303 arrays at 8192 Kangaroo envs).
+ACT_DONATE = (3,)
 # The adaptive schedule's bounds and factor (rsl_rl's).
 LR_MIN, LR_MAX, LR_FACTOR = 1e-5, 1e-2, 1.5  # LR_MIN: `PPOConfig.min_learning_rate`'s default
 
@@ -533,12 +536,13 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
     stats = jax.tree.map(jnp.sum, stats)
     return rollout, RolloutState(env_state, carry, start), stats
 
-  def host_act(policy_params, normalizer, rng, rollout_state: RolloutState, t):
-    """Step `t` of `unroll` (its key from the update's `rng`, as `make_steps` splits it):
-    (new state, its transition, its stats summed over the envs)."""
+  def host_act(policy_params, normalizer, rng, env_state, carry, start, t):
+    """Step `t` of `unroll` from a `RolloutState`'s three parts (its key from the update's
+    `rng`, as `make_steps` splits it): (new state, its transition, its stats summed over the
+    envs)."""
     _, k_unroll, _ = jax.random.split(rng, 3)
     key_t = jax.random.split(k_unroll, cfg.unroll_length)[t]
-    carry, (transition, stats) = act(policy_params, normalizer, tuple(rollout_state), key_t)
+    carry, (transition, stats) = act(policy_params, normalizer, (env_state, carry, start), key_t)
     return RolloutState(*carry), transition, jax.tree.map(jnp.sum, stats)
 
   def host_finish(carry, start, transitions, stats):
@@ -670,9 +674,12 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
 
 class HostRollout(NamedTuple):
   """A rollout that the host steps (`PPOConfig.rollout_loop="host"`): `act` is
-  `(policy_params, normalizer, rng, RolloutState, t) -> (RolloutState, Transition, stats)`, one
-  env step of every env, and `finish` is `(carry, episode_start, (Transition,) * T,
-  (stats,) * T) -> ([T, B] Transition, initial carry, stats)`; both pure, to jit or compile."""
+  `(policy_params, normalizer, rng, env_state, carry, episode_start, t) -> (RolloutState,
+  Transition, stats)`, one env step of every env, and `finish` is `(carry, episode_start,
+  (Transition,) * T, (stats,) * T) -> ([T, B] Transition, initial carry, stats)`; both pure, to
+  jit or compile. A compiled `act` may take its env state as donated (`ACT_DONATE`): a step
+  leaves the env state's unchanged fields where they are, as the scan's loop does, instead of
+  copying them into new buffers; `rollout_step` then consumes the env state it is given."""
   act: Callable
   finish: Callable
   unroll_length: int
@@ -686,7 +693,7 @@ class HostRollout(NamedTuple):
       policy_params, normalizer, rng = ts.params["policy"], ts.normalizer, ts.rng
       first, transitions, stats = rs, [], []
       for t in steps:  # dispatched asynchronously: the host runs ahead of the device
-        rs, transition, s = act(policy_params, normalizer, rng, rs, t)
+        rs, transition, s = act(policy_params, normalizer, rng, *rs, t)
         transitions.append(transition)
         stats.append(s)
       stacked, initial_carry, total = finish(first.carry, first.episode_start,

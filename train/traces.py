@@ -148,7 +148,9 @@ def _signature(args) -> str:
 
 class Program:
   """The program of jitted `fn` for arguments shaped as `args`, to compile (with XLA's
-  `compiler_options`, e.g. `{"xla_gpu_autotune_level": 0}`, if given).
+  `compiler_options`, e.g. `{"xla_gpu_autotune_level": 0}`, if given). `donate_argnums` are
+  the arguments that the compiled program takes as donated; they must be those that `fn` (a
+  `jax.jit` with them as its `donate_argnums`) donates.
 
   Attributes:
     loaded: True if the program came from `folder` (no tracing ran).
@@ -158,8 +160,14 @@ class Program:
 
   def __init__(self, fn: Callable, args: Sequence[Any], name: str,
                folder: Optional[str], key: Optional[str],
-               compiler_options: Optional[Dict[str, Any]] = None):
+               compiler_options: Optional[Dict[str, Any]] = None,
+               donate_argnums: Sequence[int] = ()):
     self._fn, self._args, self.name = fn, tuple(args), name
+    # The donated arguments' leaves, in the flat argument list of the kept program.
+    sizes = [len(jax.tree.leaves(a)) for a in self._args]
+    starts = [sum(sizes[:i]) for i in range(len(sizes))]
+    self._donate = tuple(starts[i] + j for i in sorted(set(donate_argnums))
+                         for j in range(sizes[i]))
     self._compiler_options = dict(compiler_options or {}) or None
     self._exported = None
     self._out_shape = None
@@ -232,8 +240,8 @@ class Program:
         # Named as the traced function, so that its compilation cache entry is too.
         program.__name__ = program.__qualname__ = self.name
         _cache_hits.hit = False
-        compiled = jax.jit(program).lower(*jax.tree.leaves(self._args)).compile(
-            compiler_options=self._compiler_options)
+        compiled = jax.jit(program, donate_argnums=self._donate).lower(
+            *jax.tree.leaves(self._args)).compile(compiler_options=self._compiler_options)
         # Only a program that XLA compiled here is kept: one that the compilation cache answered
         # does not serialize whole again on every backend (XLA's CPU one leaves out its code).
         if not _cache_hits.hit:
@@ -261,6 +269,8 @@ class Program:
     parts = (self._digest, sorted((self._compiler_options or {}).items()),
              os.environ.get("XLA_FLAGS", ""), jax.devices()[0].client.platform_version,
              _host_cpu())
+    if self._donate:
+      parts += (self._donate,)
     digest = hashlib.sha256(repr(parts).encode()).hexdigest()[:32]
     return os.path.join(self._folder, f"{self.name}-{digest}{EXECUTABLE_SUFFIX}")
 

@@ -307,11 +307,14 @@ def start_compiles(ppo: ppo_lib.PPO, ts: ppo_lib.TrainingState, rs: ppo_lib.Roll
 
 
 def _start_host_rollout(host: ppo_lib.HostRollout, ts, rs, folder, trace_key, options):
-  """Background compiles of a host-stepped rollout's two programs (`ppo.HostRollout`): a
-  `_Joined` whose `.compiled()` is `rollout_step`, and the rollout's output shapes."""
-  act_args = (ts.params["policy"], ts.normalizer, ts.rng, rs,
+  """Background compiles of a host-stepped rollout's two programs (`ppo.HostRollout`; the step
+  takes the env state as donated): a `_Joined` whose `.compiled()` is `rollout_step`, and the
+  rollout's output shapes."""
+  act_args = (ts.params["policy"], ts.normalizer, ts.rng, *rs,
               jax.ShapeDtypeStruct((), jnp.int32))
-  act = traces.Program(jax.jit(host.act), act_args, "rollout_act", folder, trace_key, options)
+  act = traces.Program(jax.jit(host.act, donate_argnums=ppo_lib.ACT_DONATE), act_args,
+                       "rollout_act", folder, trace_key, options,
+                       donate_argnums=ppo_lib.ACT_DONATE)
   act_compile = _BackgroundCompile(act.compile, "rollout_act")
   rs_shape, transition, stats = act.out_shape
   steps = host.unroll_length
