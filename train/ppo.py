@@ -119,9 +119,11 @@ class PPOConfig:
       T steps (with the policy's forward pass). "host": one compiled step of every env (and the
       policy) that the host calls T times, and a small program that stacks the T transitions
       into the [T, B, ...] rollout; the arithmetic is the scan's, and the update's program is
-      the same. A loop in XLA costs compile time of its own: on the CPU the wrapped env step
-      compiled in 33.4 s and 16 of them in a `lax.scan` in 42.0 s (docs/results.md, "The
-      training update's two halves alone"). With several devices the scan is used.
+      the same. A loop in XLA costs compile time of its own: on one H200 at 8192 Kangaroo envs
+      the host's step compiled in 45.1 s where the scan took 75.9 s, and the first update came
+      66.5 s after the trainer's start cold instead of 98.8 s, at the same training throughput
+      (docs/results.md, "The rollout stepped from the host"); on the CPU both compile alike.
+      `train.params` takes "host" on an accelerator. With several devices the scan is used.
     env_autotune: XLA's GEMM autotuning for the programs that step the env (the rollout with
       its policy forward, the evaluator, and on one device the reset) on a GPU; the update keeps
       it either way.
