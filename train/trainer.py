@@ -10,7 +10,9 @@ training only. The first update's row also splits `time/compile_s`: `time/init_s
 state's compile and init; on one device, on its own thread beside the traces), `time/reset_s`
 (the envs' reset, its trace and compile or load included; on one device these run beside the
 traces of both halves) and `time/rollout_compile_s` /
-`time/update_compile_s` (each half's compile or load, side by side).
+`time/update_compile_s` (each half's compile or load, side by side; with
+`PPOConfig.rollout_loop="host"` the rollout's is the longer of its step's and its stacking
+program's).
 """
 
 from __future__ import annotations
