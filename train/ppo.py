@@ -664,8 +664,8 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
     return PPO(nets, train_env, optimizer, lambda key: place(init_jit(key)),
                lambda key: place(reset_jit(key)), unroll, rollout_step,
                jax.jit(update_step), place=place, host_rollout=host_rollout)
-  if cfg.rollout_loop != "scan":
-    logging.getLogger(__name__).warning(
+  if cfg.rollout_loop != "scan":  # the accelerator's default (`train.params`): logged, not warned
+    logging.getLogger(__name__).info(
         "rollout_loop=%r runs on one device; training on %d devices scans the rollout",
         cfg.rollout_loop, num_shards)
   return parallel.data_parallel(PPO(nets, train_env, optimizer, init, reset, unroll, None, None),
