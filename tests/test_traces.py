@@ -214,6 +214,8 @@ def test_a_second_training_run_loads_every_program_and_trains_the_same(tmp_path,
   assert evals(first) == evals(second) and sorted(evals(first)) == [0, 64]
   jax.tree.map(np.testing.assert_array_equal, first.training_state.params,
                second.training_state.params)
+  if rollout_loop == "host":  # what follows does not depend on the rollout's loop
+    return
   # Another seed and a longer run load the same programs, and train as a run that traces.
   other = dataclasses.replace(cfg, seed=1, num_timesteps=2 * cfg.num_timesteps)
   loaded.clear()
