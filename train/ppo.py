@@ -672,8 +672,6 @@ def make_ppo(env, cfg: PPOConfig, devices: Optional[Sequence[Any]] = None) -> PP
                                 cfg, devices, make_steps, RolloutState)
 
 
-
-
 class HostRollout(NamedTuple):
   """A rollout that the host steps (`PPOConfig.rollout_loop="host"`): `act` is
   `(policy_params, normalizer, rng, env_state, carry, episode_start, t) -> (RolloutState,
@@ -681,7 +679,8 @@ class HostRollout(NamedTuple):
   (Transition,) * T, (stats,) * T) -> ([T, B] Transition, initial carry, stats)`; both pure, to
   jit or compile. A compiled `act` may take its env state as donated (`ACT_DONATE`): a step
   leaves the env state's unchanged fields where they are, as the scan's loop does, instead of
-  copying them into new buffers; `rollout_step` then consumes the env state it is given."""
+  copying them into new buffers; a `rollout_step` composed from it then consumes the env state
+  it is given."""
   act: Callable
   finish: Callable
   unroll_length: int
