@@ -116,10 +116,8 @@ def main(argv=None) -> int:
     from train import config as config_lib  # pylint: disable=g-import-not-at-top
     from train import run as run_lib  # pylint: disable=g-import-not-at-top
     try:
-      sets = dict(kv.split("=", 1) for kv in args.set if "=" in kv)
-      if len(sets) != len(args.set):
-        p.error(f"--set takes KEY=VALUE, got {[kv for kv in args.set if '=' not in kv]}")
-      cfg = run_lib.default_config(args.robot, "bor", {"num_envs": args.num_envs, **sets})
+      cfg = run_lib.default_config(args.robot, "bor",
+                                   {"num_envs": args.num_envs, **run_lib.overrides_of(args)})
     except config_lib.ConfigError as e:
       p.error(f"--training: {str(e).splitlines()[0]}")
   print(f"{jax.devices()[0].device_kind}, {args.robot}, {args.num_envs} envs, "
@@ -163,14 +161,12 @@ def main(argv=None) -> int:
     if host is None:
       programs.append(("rollout_step", ppo.rollout_step.lower(ts, rs)))
     else:
-      act_args = (ts.params["policy"], ts.normalizer, ts.rng, *rs,
-                  jax.ShapeDtypeStruct((), jnp.int32))
+      act_args = host.act_args(ts, rs, jax.ShapeDtypeStruct((), jnp.int32))
       _, transition, stats = jax.eval_shape(host.act, *act_args)
-      act = jax.jit(host.act, donate_argnums=ppo_lib.ACT_DONATE)
-      programs += [("rollout_act", act.lower(*act_args)),
-                   ("rollout_finish", jax.jit(host.finish).lower(
-                       rs.carry, rs.episode_start, (transition,) * host.unroll_length,
-                       (stats,) * host.unroll_length))]
+      steps = host.unroll_length
+      programs += [("rollout_act", host.donating_act().lower(*act_args)),
+                   ("rollout_finish", jax.jit(host.finish).lower(*host.finish_args(
+                       rs, (transition,) * steps, (stats,) * steps)))]
     programs.append(("update_step", ppo.update_step.lower(ts, out[0], out[2])))
   rows, compiled = [], {}
   for name, lowered in programs:

@@ -40,10 +40,10 @@ BIPED = {
 # epochs set how fast BOR learns per sample: at 8192 envs on one H200, 8 of them reached
 # 70-79% success at 4.1 M steps (2 seeds, 110k training steps/s), 16 of them 92-97% (3 seeds, 93k
 # steps/s, under the 100k target), and 12 of them 98, 84 and 90% at 4.1 M steps and 95% after
-# 49, 53 and 68 s of training (3 seeds, 96-101k steps/s on two H200s). Evaluations and exports act with a Polyak average of the actor over about 5
-# updates (`policy_ema` 0.8), which leaves training as it is: at 8 supervised epochs, a seed whose
-# last parameters scored 16.4% at 6.0 M steps scored 93.8% with the average (docs/results.md,
-# "BOR at 8192 envs on one GPU").
+# 49, 53 and 68 s of training (3 seeds, 96-101k steps/s on two H200s). Evaluations and exports
+# act with a Polyak average of the actor over about 5 updates (`policy_ema` 0.8), which leaves
+# training as it is: at 8 supervised epochs, a seed whose last parameters scored 16.4% at 6.0 M
+# steps scored 93.8% with the average (docs/results.md, "BOR at 8192 envs on one GPU").
 SMALL_BATCH = {"unroll_length": 32, "num_minibatches": 4, "num_updates_per_batch": 16,
                "learning_rate": 5e-4}
 LARGE_BATCH = {"unroll_length": 16, "num_minibatches": 16, "supervision": "phased",

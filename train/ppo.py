@@ -685,20 +685,30 @@ class HostRollout(NamedTuple):
   finish: Callable
   unroll_length: int
 
+  def act_args(self, ts: TrainingState, rs: RolloutState, t) -> tuple:
+    """`act`'s arguments for step `t` (an int32 scalar, or its shape) from `rs`."""
+    return (ts.params["policy"], ts.normalizer, ts.rng, *rs, t)
+
+  def finish_args(self, first: RolloutState, transitions, stats) -> tuple:
+    """`finish`'s arguments for the T steps' `transitions` and `stats` from `first`."""
+    return (first.carry, first.episode_start, tuple(transitions), tuple(stats))
+
+  def donating_act(self) -> Callable:
+    """`act` jitted with its env state donated (`ACT_DONATE`), as the trainer compiles it."""
+    return jax.jit(self.act, donate_argnums=ACT_DONATE)
+
   def compose(self, act: Callable, finish: Callable) -> Callable:
     """`rollout_step` from the callables `act` and `finish` (jitted or compiled):
     `(TrainingState, RolloutState) -> (Rollout, RolloutState, stats)`, as the scan's."""
     steps = [np.int32(t) for t in range(self.unroll_length)]
 
     def rollout_step(ts: TrainingState, rs: RolloutState):
-      policy_params, normalizer, rng = ts.params["policy"], ts.normalizer, ts.rng
       first, transitions, stats = rs, [], []
       for t in steps:  # dispatched asynchronously: the host runs ahead of the device
-        rs, transition, s = act(policy_params, normalizer, rng, *rs, t)
+        rs, transition, s = act(*self.act_args(ts, rs, t))
         transitions.append(transition)
         stats.append(s)
-      stacked, initial_carry, total = finish(first.carry, first.episode_start,
-                                             tuple(transitions), tuple(stats))
+      stacked, initial_carry, total = finish(*self.finish_args(first, transitions, stats))
       return losses.Rollout(stacked, initial_carry, rs.env_state.obs), rs, total
 
     return rollout_step

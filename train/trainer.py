@@ -312,22 +312,21 @@ def _start_host_rollout(host: ppo_lib.HostRollout, ts, rs, folder, trace_key, op
   """Background compiles of a host-stepped rollout's two programs (`ppo.HostRollout`; the step
   takes the env state as donated): a `_Joined` whose `.compiled()` is `rollout_step`, and the
   rollout's output shapes."""
-  act_args = (ts.params["policy"], ts.normalizer, ts.rng, *rs,
-              jax.ShapeDtypeStruct((), jnp.int32))
-  act = traces.Program(jax.jit(host.act, donate_argnums=ppo_lib.ACT_DONATE), act_args,
+  act = traces.Program(host.donating_act(),
+                       host.act_args(ts, rs, jax.ShapeDtypeStruct((), jnp.int32)),
                        "rollout_act", folder, trace_key, options,
                        donate_argnums=ppo_lib.ACT_DONATE)
   act_compile = _BackgroundCompile(act.compile, "rollout_act")
   rs_shape, transition, stats = act.out_shape
   steps = host.unroll_length
-  finish = traces.Program(jax.jit(host.finish), (rs.carry, rs.episode_start, (transition,) * steps,
-                                        (stats,) * steps), "rollout_finish", folder, trace_key)
+  finish = traces.Program(jax.jit(host.finish),
+                          host.finish_args(rs, (transition,) * steps, (stats,) * steps),
+                          "rollout_finish", folder, trace_key)
   finish_compile = _BackgroundCompile(finish.compile, "rollout_finish")
   stacked, initial_carry, total = finish.out_shape
   shape = (losses.Rollout(stacked, initial_carry, rs_shape.env_state.obs), rs_shape,
            total)
-  joined = _Joined(lambda act_c, finish_c: host.compose(act_c, finish_c),
-                   act_compile, finish_compile)
+  joined = _Joined(host.compose, act_compile, finish_compile)
   return joined, shape
 
 
@@ -341,9 +340,6 @@ class _Joined:
   @property
   def compile_s(self) -> float:
     return max(p.compile_s for p in self._parts)
-
-  def ready(self) -> bool:
-    return all(p.ready() for p in self._parts)
 
   def compiled(self):
     return self._combine(*(p.compiled() for p in self._parts))
